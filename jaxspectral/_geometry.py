@@ -1,0 +1,113 @@
+"""Per-face geometry as pure functions of vertex positions (extrinsic) or squared edge lengths (intrinsic).
+
+Conventions: corner ``k`` of a face is ``faces[:, k]``; quantities "of edge k" refer to the edge *opposite*
+corner ``k``, from ``faces[:, k + 1]`` to ``faces[:, k + 2]`` (indices mod 3). All functions are safe at
+degenerate faces: values and gradients stay finite (double-``where``), degenerate faces get zero area and zero
+cotangents.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+__all__ = [
+    "squared_edge_lengths",
+    "face_areas_from_squared_lengths",
+    "cotangents_from_squared_lengths",
+    "face_areas",
+    "face_normals",
+    "vertex_normals",
+]
+
+_NEXT = jnp.array([1, 2, 0])
+_PREV = jnp.array([2, 0, 1])
+
+
+def _tiny(dtype) -> float:
+    return float(jnp.finfo(dtype).tiny) ** 0.5
+
+
+def _safe_sqrt(x: Array) -> Array:
+    """sqrt with a finite gradient at 0 (returns 0 there, gradient 0)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def _safe_normalize(x: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    nrm2 = jnp.sum(x * x, axis=-1, keepdims=True)
+    ok = nrm2 > _tiny(x.dtype) ** 2
+    return jnp.where(ok, x / jnp.sqrt(jnp.where(ok, nrm2, 1.0)), 0.0)
+
+
+def squared_edge_lengths(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float[Array, "m 3"]:
+    """Squared length of the edge opposite each corner.
+
+    Parameters
+    ----------
+    vertices : Array, float32/float64, shape (n, d)
+        Vertex positions (any dimension ``d``; 3 for surfaces).
+    faces : Array, int, shape (m, 3)
+        Triangle vertex indices.
+
+    Returns
+    -------
+    Array, shape (m, 3)
+        ``l2[f, k] = |v[faces[f, k+1]] - v[faces[f, k+2]]|^2``.
+    """
+    p = vertices[faces]  # (m, 3, d)
+    e = p[:, _PREV] - p[:, _NEXT]
+    return jnp.sum(e * e, axis=-1)
+
+
+def face_areas_from_squared_lengths(l2: Float[Array, "m 3"]) -> Float[Array, " m"]:
+    """Triangle areas from squared edge lengths (Kahan's stable Heron formula).
+
+    Returns 0 (with finite gradient) for degenerate triangles and for length triples violating the triangle
+    inequality.
+    """
+    s = jnp.sort(_safe_sqrt(l2), axis=-1)  # ascending: c <= b <= a
+    c, b, a = s[:, 0], s[:, 1], s[:, 2]
+    prod = (a + (b + c)) * (c - (a - b)) * (c + (a - b)) * (a + (b - c))
+    return 0.25 * _safe_sqrt(prod)
+
+
+def cotangents_from_squared_lengths(
+    l2: Float[Array, "m 3"], areas: Float[Array, " m"] | None = None
+) -> Float[Array, "m 3"]:
+    """Cotangent of the angle at each corner: ``cot_k = (l2_{k+1} + l2_{k+2} - l2_k) / (4 A)``.
+
+    Degenerate faces (area below ``sqrt(tiny) * max(l2)``) get cotangent 0: they then contribute nothing to the
+    stiffness matrix (a documented regularisation; :class:`~jaxspectral.Mesh` rejects such faces unless asked
+    to allow them).
+    """
+    if areas is None:
+        areas = face_areas_from_squared_lengths(l2)
+    num = l2[:, _NEXT] + l2[:, _PREV] - l2
+    scale = jnp.max(l2, axis=-1)
+    ok = areas > _tiny(l2.dtype) * scale
+    denom = jnp.where(ok, 4.0 * areas, 1.0)
+    return jnp.where(ok[:, None], num / denom[:, None], 0.0)
+
+
+def _face_cross(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float[Array, "m 3"]:
+    p = vertices[faces]
+    return jnp.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+
+
+def face_areas(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float[Array, " m"]:
+    """Triangle areas from positions (half the norm of the edge cross product), shape (m,)."""
+    x = _face_cross(vertices, faces)
+    return 0.5 * _safe_sqrt(jnp.sum(x * x, axis=-1))
+
+
+def face_normals(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float[Array, "m 3"]:
+    """Unit face normals, right-handed with the face orientation; 0 for degenerate faces. Shape (m, 3)."""
+    return _safe_normalize(_face_cross(vertices, faces))
+
+
+def vertex_normals(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float[Array, "n 3"]:
+    """Area-weighted unit vertex normals, shape (n, 3); 0 for unreferenced vertices."""
+    x = _face_cross(vertices, faces)  # length 2A, direction normal
+    acc = jnp.zeros_like(vertices).at[faces.reshape(-1)].add(jnp.repeat(x, 3, axis=0))
+    return _safe_normalize(acc)

@@ -1,0 +1,299 @@
+"""Discrete differential operators of a triangle mesh: cotangent stiffness, mass matrices, graph Laplacians,
+face gradient and vertex divergence.
+
+Layering (one gradient path): ``vertices -> squared edge lengths (m, 3) -> cotangents (m, 3) -> matrices``.
+The ``*_from_squared_lengths`` functions are the intrinsic layer; the others take positions.
+
+Sign convention: the stiffness ``C`` is positive semi-definite, ``C_ij = -(cot a_ij + cot b_ij) / 2`` for an
+edge ``ij`` and ``C_ii = -sum_j C_ij``, so ``C == -igl.cotmatrix`` and ``C phi = lambda M phi`` has
+``lambda >= 0``. On a mesh with boundary this is the natural (Neumann) condition.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._geometry import (
+    _face_cross,
+    _safe_normalize,
+    _safe_sqrt,
+    cotangents_from_squared_lengths,
+    face_areas_from_squared_lengths,
+    squared_edge_lengths,
+)
+from ._mesh import Mesh
+from ._sparse import SparsityPattern, SymmetricSparse
+from ._topology import Topology
+
+__all__ = [
+    "MassType",
+    "edge_pattern",
+    "cotangent_weights",
+    "stiffness_from_squared_lengths",
+    "mass_from_squared_lengths",
+    "stiffness_matrix",
+    "mass_matrix",
+    "laplacian",
+    "graph_laplacian",
+    "face_gradient",
+    "vertex_divergence",
+]
+
+MassType = Literal["lumped", "voronoi", "fem"]
+_MASS_TYPES = ("lumped", "voronoi", "fem")
+_NEXT = jnp.array([1, 2, 0])
+_PREV = jnp.array([2, 0, 1])
+
+
+def edge_pattern(topology: Topology) -> SparsityPattern:
+    """The sparsity pattern of the vertex-edge graph (diagonal plus one entry per edge), cached per topology."""
+    cache = topology.__dict__
+    if "_edge_pattern" not in cache:
+        e = topology.edges
+        cache["_edge_pattern"] = SparsityPattern(topology.n_vertices, e[:, 0], e[:, 1])
+    return cache["_edge_pattern"]
+
+
+def _diag_pattern(topology: Topology) -> SparsityPattern:
+    cache = topology.__dict__
+    if "_diag_pattern" not in cache:
+        cache["_diag_pattern"] = SparsityPattern.diagonal(topology.n_vertices)
+    return cache["_diag_pattern"]
+
+
+def _faces(topology: Topology) -> Array:
+    return jnp.asarray(topology.faces)
+
+
+def _scatter_vertices(values: Float[Array, "m 3"], topology: Topology) -> Float[Array, " n"]:
+    """Sum per-corner values into their vertices, shape (n,)."""
+    return jax.ops.segment_sum(values.reshape(-1), _faces(topology).reshape(-1), num_segments=topology.n_vertices)
+
+
+def _scatter_edges(values: Float[Array, "m 3"], topology: Topology) -> Float[Array, " E"]:
+    """Sum per-face-edge values (edge opposite corner k) into unique edges, shape (E,)."""
+    fe = jnp.asarray(topology.face_edges).reshape(-1)
+    return jax.ops.segment_sum(values.reshape(-1), fe, num_segments=topology.n_edges)
+
+
+# -- intrinsic layer ---------------------------------------------------------------------------------------------
+
+
+def stiffness_from_squared_lengths(l2: Float[Array, "m 3"], topology: Topology) -> SymmetricSparse:
+    """PSD cotangent stiffness from squared edge lengths ``l2`` (m, 3) (edge opposite corner k).
+
+    Returns
+    -------
+    SymmetricSparse, shape (n, n), on :func:`edge_pattern`
+        ``offdiag[e] = -(cot a_e + cot b_e) / 2``, ``diag = -row sums of offdiag``.
+    """
+    half_cot = 0.5 * cotangents_from_squared_lengths(l2)
+    w = _scatter_edges(half_cot, topology)  # (E,) cotangent weights
+    # vertex i of a face touches the edges opposite its two other corners
+    diag = _scatter_vertices(half_cot[:, _NEXT] + half_cot[:, _PREV], topology)
+    return SymmetricSparse(edge_pattern(topology), diag, -w)
+
+
+def _voronoi_corner_areas(l2: Float[Array, "m 3"], areas: Float[Array, " m"]) -> Float[Array, "m 3"]:
+    """Mixed Voronoi area of each corner (Meyer et al. 2002, as libigl's MASSMATRIX_TYPE_VORONOI)."""
+    cot = cotangents_from_squared_lengths(l2, areas)
+    # corner i: edges (i, i+1) and (i, i+2) are opposite corners i+2 and i+1
+    vor = (l2[:, _PREV] * cot[:, _PREV] + l2[:, _NEXT] * cot[:, _NEXT]) / 8.0
+    obtuse = cot < 0
+    any_obtuse = jnp.any(obtuse, axis=1, keepdims=True)
+    a = areas[:, None]
+    return jnp.where(any_obtuse, jnp.where(obtuse, 0.5 * a, 0.25 * a), vor)
+
+
+def mass_from_squared_lengths(l2: Float[Array, "m 3"], topology: Topology, kind: MassType = "lumped") -> SymmetricSparse:
+    """Mass matrix from squared edge lengths.
+
+    Parameters
+    ----------
+    l2 : Array, shape (m, 3)
+        Squared length of the edge opposite each corner.
+    topology : Topology
+        Static connectivity.
+    kind : {"lumped", "voronoi", "fem"}
+        ``"lumped"``: barycentric, each face gives A/3 to each corner (diagonal).
+        ``"voronoi"``: mixed Voronoi areas, Meyer et al. 2002 (diagonal, equals libigl's VORONOI).
+        ``"fem"``: consistent linear-FEM mass, A/6 on the diagonal and A/12 per edge (on :func:`edge_pattern`).
+
+    Returns
+    -------
+    SymmetricSparse, shape (n, n)
+        Diagonal pattern for ``lumped``/``voronoi``; edge pattern for ``fem``. Entries sum to the total area.
+    """
+    areas = face_areas_from_squared_lengths(l2)
+    if kind == "lumped":
+        corner = jnp.broadcast_to(areas[:, None] / 3.0, l2.shape)
+        return SymmetricSparse(_diag_pattern(topology), _scatter_vertices(corner, topology), jnp.zeros(0, l2.dtype))
+    if kind == "voronoi":
+        corner = _voronoi_corner_areas(l2, areas)
+        return SymmetricSparse(_diag_pattern(topology), _scatter_vertices(corner, topology), jnp.zeros(0, l2.dtype))
+    if kind == "fem":
+        a = jnp.broadcast_to(areas[:, None], l2.shape)
+        return SymmetricSparse(edge_pattern(topology), _scatter_vertices(a / 6.0, topology), _scatter_edges(a / 12.0, topology))
+    raise ValueError(f"unknown mass type {kind!r}; expected one of {_MASS_TYPES}")
+
+
+# -- positions layer ---------------------------------------------------------------------------------------------
+
+
+@partial(jax.jit, static_argnames=("topology",))
+def cotangent_weights(vertices: Float[Array, "n 3"], topology: Topology) -> Float[Array, " E"]:
+    """Cotangent weight of every unique edge, ``w_e = (cot a_e + cot b_e) / 2`` (one term on the boundary).
+
+    Returns
+    -------
+    Array, shape (E,), ordered as ``topology.edges``.
+    """
+    half_cot = 0.5 * cotangents_from_squared_lengths(squared_edge_lengths(vertices, _faces(topology)))
+    return _scatter_edges(half_cot, topology)
+
+
+@partial(jax.jit, static_argnames=("topology",))
+def stiffness_matrix(vertices: Float[Array, "n 3"], topology: Topology) -> SymmetricSparse:
+    """PSD cotangent stiffness ``C`` (``== -igl.cotmatrix``) from vertex positions, shape (n, n)."""
+    return stiffness_from_squared_lengths(squared_edge_lengths(vertices, _faces(topology)), topology)
+
+
+@partial(jax.jit, static_argnames=("topology", "kind"))
+def mass_matrix(vertices: Float[Array, "n 3"], topology: Topology, kind: MassType = "lumped") -> SymmetricSparse:
+    """Mass matrix from vertex positions; see :func:`mass_from_squared_lengths` for ``kind``."""
+    return mass_from_squared_lengths(squared_edge_lengths(vertices, _faces(topology)), topology, kind)
+
+
+@partial(jax.jit, static_argnames=("mass",))
+def laplacian(mesh: Mesh, mass: MassType = "lumped") -> tuple[SymmetricSparse, SymmetricSparse]:
+    r"""Cotangent stiffness and mass matrices of a triangle mesh.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Vertices (n, 3) float32/float64 (differentiable) and faces (m, 3).
+    mass : {"lumped", "voronoi", "fem"}
+        Barycentric lumped, mixed Voronoi (Meyer et al. 2002) or consistent FEM mass.
+
+    Returns
+    -------
+    stiffness, mass : SymmetricSparse, shape (n, n)
+        ``stiffness`` is positive semi-definite, ``stiffness == -igl.cotmatrix``; ``stiffness @ 1 == 0``.
+
+    Notes
+    -----
+    Pairs as ``stiffness @ phi = lambda * mass @ phi`` with ``lambda >= 0``; boundaries get the natural
+    (Neumann) condition. One compilation per topology and mass type; the squared edge lengths are computed
+    once for both matrices. Faces of (near) zero area get zero cotangents.
+
+    Examples
+    --------
+    >>> import jaxspectral as js
+    >>> C, M = js.laplacian(js.shapes.icosphere(1), mass="voronoi")
+    >>> C.shape, bool(abs(M.diag.sum() - 4 * 3.14159) < 0.6)
+    ((42, 42), True)
+    """
+    if mass not in _MASS_TYPES:
+        raise ValueError(f"unknown mass type {mass!r}; expected one of {_MASS_TYPES}")
+    topo = mesh.topology
+    l2 = squared_edge_lengths(mesh.vertices, _faces(topo))
+    return stiffness_from_squared_lengths(l2, topo), mass_from_squared_lengths(l2, topo, mass)
+
+
+@partial(jax.jit, static_argnames=("topology", "weights"))
+def graph_laplacian(
+    topology: Topology,
+    vertices: Float[Array, "n 3"] | None = None,
+    weights: Literal["uniform", "inverse_length"] = "uniform",
+) -> SymmetricSparse:
+    """PSD graph Laplacian ``L = D - W`` of the vertex-edge graph.
+
+    Parameters
+    ----------
+    topology : Topology
+        Static connectivity (``mesh.topology``).
+    vertices : Array, shape (n, 3), optional
+        Positions; needed for ``weights="inverse_length"`` (and sets the dtype).
+    weights : {"uniform", "inverse_length"}
+        ``W_ij = 1`` or ``W_ij = 1 / |v_i - v_j|`` for every edge ``ij``.
+    """
+    e = jnp.asarray(topology.edges)
+    n = topology.n_vertices
+    if weights == "uniform":
+        dtype = vertices.dtype if vertices is not None else jnp.result_type(float)
+        w = jnp.ones(topology.n_edges, dtype)
+    elif weights == "inverse_length":
+        if vertices is None:
+            raise ValueError("weights='inverse_length' needs vertices")
+        d = vertices[e[:, 0]] - vertices[e[:, 1]]
+        length = _safe_sqrt(jnp.sum(d * d, axis=-1))
+        w = jnp.where(length > 0, 1.0 / jnp.where(length > 0, length, 1.0), 0.0)
+    else:
+        raise ValueError(f"unknown weights {weights!r}; expected 'uniform' or 'inverse_length'")
+    deg = jax.ops.segment_sum(w, e[:, 0], num_segments=n) + jax.ops.segment_sum(w, e[:, 1], num_segments=n)
+    return SymmetricSparse(edge_pattern(topology), deg, -w)
+
+
+def _gradient_basis(vertices: Float[Array, "n 3"], faces: Array) -> tuple[Array, Array]:
+    """Per face: gradients of the three hat functions (m, 3, 3) and areas (m,)."""
+    p = vertices[faces]
+    x = _face_cross(vertices, faces)
+    dbl = _safe_sqrt(jnp.sum(x * x, axis=-1))
+    nrm = _safe_normalize(x)
+    e = p[:, _PREV] - p[:, _NEXT]  # edge opposite corner k, oriented k+1 -> k+2
+    ok = dbl > 0
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, dbl, 1.0), 0.0)
+    basis = jnp.cross(nrm[:, None, :], e) * inv[:, None, None]
+    return basis, 0.5 * dbl
+
+
+@partial(jax.jit, static_argnames=("topology",))
+def face_gradient(
+    vertices: Float[Array, "n 3"], topology: Topology, u: Float[Array, "n ..."]
+) -> Float[Array, "m 3 ..."]:
+    """Gradient of the piecewise-linear function ``u`` on every face.
+
+    Parameters
+    ----------
+    u : Array, shape (n,) or (n, c)
+        Per-vertex values.
+
+    Returns
+    -------
+    Array, shape (m, 3) or (m, 3, c)
+        Constant gradient vector per face, tangent to the face. ``C == G^T diag(A) G`` for the stiffness ``C``.
+    """
+    faces = _faces(topology)
+    basis, _ = _gradient_basis(vertices, faces)
+    return jnp.einsum("mkd,mk...->md...", basis, u[faces])
+
+
+@partial(jax.jit, static_argnames=("topology",))
+def vertex_divergence(
+    vertices: Float[Array, "n 3"], topology: Topology, field: Float[Array, "m 3 ..."]
+) -> Float[Array, "n ..."]:
+    """Integrated divergence at vertices of a per-face vector field, ``div X = -G^T diag(A) X``.
+
+    With this sign ``vertex_divergence(face_gradient(u)) == -C @ u`` (libigl's convention: the divergence of a
+    gradient is the cotangent matrix ``igl.cotmatrix`` applied to ``u``), as used by the heat method.
+
+    Parameters
+    ----------
+    field : Array, shape (m, 3) or (m, 3, c)
+        One vector per face.
+
+    Returns
+    -------
+    Array, shape (n,) or (n, c)
+    """
+    faces = _faces(topology)
+    basis, area = _gradient_basis(vertices, faces)
+    corner = -jnp.einsum("mkd,md...->mk...", basis, field) * area.reshape((-1, 1) + (1,) * (field.ndim - 2))
+    return jax.ops.segment_sum(
+        corner.reshape((-1,) + corner.shape[2:]), faces.reshape(-1), num_segments=topology.n_vertices
+    )
