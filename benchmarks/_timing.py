@@ -1,0 +1,124 @@
+"""Shared timing helper for the benchmarks.
+
+* :func:`time_jax` times a JAX callable: the first call (trace + compile + one run) on its own, then the steady
+  state as the median of repeated ``jax.block_until_ready`` calls.
+* :func:`time_host` times a plain host callable (a peer: SciPy, libigl, ...) the same way; its first call is
+  a warm-up reported apart.
+* :func:`machine_info` records where the numbers came from; :func:`write_results` writes
+  ``benchmarks/results/<name>.json``.
+
+Steady state runs at least ``repeat`` calls and keeps going until ``min_time`` seconds have been spent (capped at
+``max_repeat`` calls). Times are in seconds in the returned dicts; the scripts print milliseconds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import jax
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+
+def _steady(call: Callable[[], Any], repeat: int, min_time: float, max_repeat: int) -> list[float]:
+    times: list[float] = []
+    total = 0.0
+    while len(times) < repeat or (total < min_time and len(times) < max_repeat):
+        t0 = time.perf_counter()
+        call()
+        dt = time.perf_counter() - t0
+        times.append(dt)
+        total += dt
+    return times
+
+
+def _summary(first: float, times: list[float]) -> dict[str, Any]:
+    return {
+        "first_s": first,
+        "median_s": statistics.median(times),
+        "min_s": min(times),
+        "max_s": max(times),
+        "repeats": len(times),
+    }
+
+
+def time_jax(
+    fn: Callable[..., Any], *args: Any, repeat: int = 7, min_time: float = 0.5, max_repeat: int = 200
+) -> dict[str, Any]:
+    """Time ``fn(*args)`` (a jitted JAX callable).
+
+    Returns ``first_s`` (first call: trace, compile and one run), ``median_s``/``min_s``/``max_s`` of the
+    steady state and the number of steady ``repeats``. ``compile_s`` is ``first_s - median_s``, an estimate of
+    the one-off cost.
+    """
+    call = lambda: jax.block_until_ready(fn(*args))
+    t0 = time.perf_counter()
+    call()
+    first = time.perf_counter() - t0
+    out = _summary(first, _steady(call, repeat, min_time, max_repeat))
+    out["compile_s"] = max(first - out["median_s"], 0.0)
+    return out
+
+
+def time_host(
+    fn: Callable[..., Any], *args: Any, repeat: int = 7, min_time: float = 0.5, max_repeat: int = 200
+) -> dict[str, Any]:
+    """Time a plain host callable ``fn(*args)``; same keys as :func:`time_jax` (``first_s`` is the warm-up)."""
+    call = lambda: fn(*args)
+    t0 = time.perf_counter()
+    call()
+    first = time.perf_counter() - t0
+    return _summary(first, _steady(call, repeat, min_time, max_repeat))
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def machine_info() -> dict[str, Any]:
+    """CPU count, platform, Python and library versions, JAX backend and devices, x64 flag."""
+    return {
+        "cpu_count": os.cpu_count(),
+        "affinity_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
+        "platform": platform.platform(),
+        "processor": platform.processor() or platform.machine(),
+        "python": platform.python_version(),
+        "versions": {
+            d: _version(d) for d in ("jax", "jaxlib", "numpy", "scipy", "libigl", "robust_laplacian", "trimesh")
+        },
+        "jax_backend": jax.default_backend(),
+        "devices": [str(d) for d in jax.devices()],
+        "jax_enable_x64": bool(jax.config.jax_enable_x64),
+    }
+
+
+def write_results(name: str, payload: dict[str, Any], results_dir: str | os.PathLike | None = None) -> Path:
+    """Write ``payload`` plus ``machine`` info and a UTC timestamp to ``<results_dir>/<name>.json``."""
+    out_dir = Path(results_dir) if results_dir is not None else RESULTS_DIR
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / f"{name}.json"
+    doc = {
+        "benchmark": name,
+        "timestamp_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "machine": machine_info(),
+        **payload,
+    }
+    path.write_text(json.dumps(doc, indent=2, sort_keys=False) + "\n")
+    return path
+
+
+def ms(seconds: float) -> str:
+    """Format seconds as milliseconds for tables."""
+    x = seconds * 1e3
+    return f"{x:.0f}" if x >= 1000 else f"{x:.1f}" if x >= 100 else f"{x:.2f}"
