@@ -110,7 +110,9 @@ def _voronoi_corner_areas(l2: Float[Array, "m 3"], areas: Float[Array, " m"]) ->
     return jnp.where(any_obtuse, jnp.where(obtuse, 0.5 * a, 0.25 * a), vor)
 
 
-def mass_from_squared_lengths(l2: Float[Array, "m 3"], topology: Topology, kind: MassType = "lumped") -> SymmetricSparse:
+def mass_from_squared_lengths(
+    l2: Float[Array, "m 3"], topology: Topology, kind: MassType = "lumped"
+) -> SymmetricSparse:
     """Mass matrix from squared edge lengths.
 
     Parameters
@@ -138,7 +140,8 @@ def mass_from_squared_lengths(l2: Float[Array, "m 3"], topology: Topology, kind:
         return SymmetricSparse(_diag_pattern(topology), _scatter_vertices(corner, topology), jnp.zeros(0, l2.dtype))
     if kind == "fem":
         a = jnp.broadcast_to(areas[:, None], l2.shape)
-        return SymmetricSparse(edge_pattern(topology), _scatter_vertices(a / 6.0, topology), _scatter_edges(a / 12.0, topology))
+        diag, off = _scatter_vertices(a / 6.0, topology), _scatter_edges(a / 12.0, topology)
+        return SymmetricSparse(edge_pattern(topology), diag, off)
     raise ValueError(f"unknown mass type {kind!r}; expected one of {_MASS_TYPES}")
 
 

@@ -139,7 +139,7 @@ class Topology:
         src = self.faces[f, (k + 1) % 3]
         dst = self.faces[f, (k + 2) % 3]
         nxt: dict[int, int] = {}
-        for s, d in zip(src.tolist(), dst.tolist()):
+        for s, d in zip(src.tolist(), dst.tolist(), strict=True):
             nxt.setdefault(s, d)
         seen: set[int] = set()
         loops = []

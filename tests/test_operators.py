@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import jax
-import jax.test_util
 import jax.numpy as jnp
+import jax.test_util
 import numpy as np
 import pytest
 import scipy.linalg
@@ -210,7 +210,9 @@ def test_random_meshes_give_finite_outputs(seed, noise):
         C, M = js.laplacian(mesh, mass=mass)
         assert np.isfinite(np.asarray(C.diag)).all() and np.isfinite(np.asarray(C.offdiag)).all()
         assert np.isfinite(np.asarray(M.diag)).all() and (np.asarray(M.diag) >= 0).all()
-        g = jax.grad(lambda x: jnp.sum(js.laplacian(mesh.replace(vertices=x), mass=mass)[0].offdiag ** 2))(mesh.vertices)
+        g = jax.grad(lambda x, k=mass: jnp.sum(js.laplacian(mesh.replace(vertices=x), mass=k)[0].offdiag ** 2))(
+            mesh.vertices
+        )
         assert np.isfinite(np.asarray(g)).all()
 
 
