@@ -4,6 +4,9 @@
   state as the median of repeated ``jax.block_until_ready`` calls.
 * :func:`time_host` times a plain host callable (a peer: SciPy, libigl, ...) the same way; its first call is
   a warm-up reported apart.
+* :class:`Suite` does both for a set of callables, interleaved: the steady-state calls run in several rounds
+  over all of them, so that load from other processes on a shared machine hits every entry alike and ratios
+  between entries stay meaningful.
 * :func:`machine_info` records where the numbers came from; :func:`write_results` writes
   ``benchmarks/results/<name>.json``.
 
@@ -77,6 +80,48 @@ def time_host(
     call()
     first = time.perf_counter() - t0
     return _summary(first, _steady(call, repeat, min_time, max_repeat))
+
+
+class Suite:
+    """Callables timed together: first calls at :meth:`add_jax`/:meth:`add_host`, steady state by :meth:`run`.
+
+    :meth:`run` makes ``rounds`` passes; each pass calls every entry at least ``repeat`` times and for at least
+    ``min_time / rounds`` seconds (at most ``max_repeat`` calls). Summaries pool the samples of all passes.
+    """
+
+    def __init__(self, repeat: int = 3, min_time: float = 0.5, rounds: int = 3, max_repeat: int = 100):
+        self.repeat, self.min_time, self.rounds, self.max_repeat = repeat, min_time, rounds, max_repeat
+        self._calls: dict[str, Callable[[], Any]] = {}
+        self._first: dict[str, float] = {}
+        self._jax: set[str] = set()
+
+    def _add(self, name: str, call: Callable[[], Any]) -> None:
+        t0 = time.perf_counter()
+        call()
+        self._first[name] = time.perf_counter() - t0
+        self._calls[name] = call
+
+    def add_jax(self, name: str, fn: Callable[..., Any], *args: Any) -> None:
+        """Register a JAX callable; its first call (trace + compile + run) is timed now."""
+        self._add(name, lambda: jax.block_until_ready(fn(*args)))
+        self._jax.add(name)
+
+    def add_host(self, name: str, fn: Callable[..., Any], *args: Any) -> None:
+        """Register a host callable; its first call (warm-up) is timed now."""
+        self._add(name, lambda: fn(*args))
+
+    def run(self) -> dict[str, dict[str, Any]]:
+        """Steady-state summaries per entry, keys as :func:`time_jax`."""
+        samples: dict[str, list[float]] = {k: [] for k in self._calls}
+        for _ in range(self.rounds):
+            for name, call in self._calls.items():
+                samples[name] += _steady(call, self.repeat, self.min_time / self.rounds, self.max_repeat)
+        out = {}
+        for name, times in samples.items():
+            out[name] = _summary(self._first[name], times)
+            if name in self._jax:
+                out[name]["compile_s"] = max(self._first[name] - out[name]["median_s"], 0.0)
+        return out
 
 
 def _version(dist: str) -> str | None:

@@ -37,7 +37,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import robust_laplacian  # noqa: E402
 import trimesh  # noqa: E402
-from _timing import ms, time_host, time_jax, write_results  # noqa: E402
+from _timing import Suite, ms, write_results  # noqa: E402
 
 import jaxspectral as js  # noqa: E402
 
@@ -84,21 +84,17 @@ def check_against_igl(C: js.SymmetricSparse, M: js.SymmetricSparse, V: np.ndarra
     return res
 
 
-def bench_size(label: str, V: np.ndarray, F: np.ndarray, repeat: int, min_time: float) -> dict:
-    kw = {"repeat": repeat, "min_time": min_time}
-    # a slow peer (robust_laplacian at 115k ~1 s a call) gets fewer repeats
-    kw_slow = {"repeat": max(3, repeat // 2), "min_time": min_time}
-    t: dict[str, dict] = {}
-
-    t["build_mesh"] = time_host(js.Mesh, V, F, **kw_slow)
+def bench_size(label: str, V: np.ndarray, F: np.ndarray, repeat: int, min_time: float, rounds: int) -> dict:
+    s = Suite(repeat=repeat, min_time=min_time, rounds=rounds)
+    s.add_host("build_mesh", js.Mesh, V, F)
     mesh = js.Mesh(V, F)
     topo = mesh.topology
     v = mesh.vertices
 
     for mass in ("voronoi", "lumped", "fem"):
-        t[f"ours_{mass}"] = time_jax(lambda m, mass=mass: js.laplacian(m, mass=mass), mesh, **kw)
-    t["ours_stiffness"] = time_jax(lambda x: js.stiffness_matrix(x, topo), v, **kw)
-    t["ours_mass_voronoi"] = time_jax(lambda x: js.mass_matrix(x, topo, kind="voronoi"), v, **kw)
+        s.add_jax(f"ours_{mass}", lambda m, mass=mass: js.laplacian(m, mass=mass), mesh)
+    s.add_jax("ours_stiffness", lambda x: js.stiffness_matrix(x, topo), v)
+    s.add_jax("ours_mass_voronoi", lambda x: js.mass_matrix(x, topo, kind="voronoi"), v)
 
     C, M = js.laplacian(mesh, mass="voronoi")
     check = check_against_igl(C, M, V, F)
@@ -114,21 +110,21 @@ def bench_size(label: str, V: np.ndarray, F: np.ndarray, repeat: int, min_time: 
         c, m = forward(x)
         return jnp.vdot(c.offdiag, r1) + jnp.vdot(c.diag, r2) + jnp.vdot(m.diag, r3)
 
-    t["ours_grad"] = time_jax(jax.jit(jax.grad(loss)), v, **kw)
+    s.add_jax("ours_grad", jax.jit(jax.grad(loss)), v)
     _, vjp_fn = jax.vjp(forward, v)
     ct = (js.SymmetricSparse(C.pattern, r2, r1), js.SymmetricSparse(M.pattern, r3, jnp.zeros_like(M.offdiag)))
-    t["ours_vjp_backward"] = time_jax(jax.jit(lambda f, c: f(c)), vjp_fn, ct, **kw)
+    s.add_jax("ours_vjp_backward", jax.jit(lambda f, c: f(c)), vjp_fn, ct)
 
-    t["igl_cot_mass"] = time_host(
-        lambda: (igl.cotmatrix(V, F), igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI)), **kw
-    )
-    t["igl_cotmatrix"] = time_host(igl.cotmatrix, V, F, **kw)
-    t["igl_massmatrix_voronoi"] = time_host(igl.massmatrix, V, F, igl.MASSMATRIX_TYPE_VORONOI, **kw)
-    t["robust_laplacian"] = time_host(robust_laplacian.mesh_laplacian, V, F, **kw_slow)
+    s.add_host("igl_cot_mass", lambda: (igl.cotmatrix(V, F), igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI)))
+    s.add_host("igl_cotmatrix", igl.cotmatrix, V, F)
+    s.add_host("igl_massmatrix_voronoi", igl.massmatrix, V, F, igl.MASSMATRIX_TYPE_VORONOI)
+    s.add_host("robust_laplacian", robust_laplacian.mesh_laplacian, V, F)
+    t = s.run()
 
     med = {k: d["median_s"] for k, d in t.items()}
     ratios = {
         "ours_over_igl": med["ours_voronoi"] / med["igl_cot_mass"],
+        "ours_over_igl_min": t["ours_voronoi"]["min_s"] / t["igl_cot_mass"]["min_s"],
         "ours_stiffness_over_igl_cotmatrix": med["ours_stiffness"] / med["igl_cotmatrix"],
         "ours_mass_over_igl_massmatrix": med["ours_mass_voronoi"] / med["igl_massmatrix_voronoi"],
         "ours_over_robust_laplacian": med["ours_voronoi"] / med["robust_laplacian"],
@@ -161,7 +157,8 @@ def tables(results: list[dict]) -> str:
         ("ours grad", "ours_grad"), ("ours VJP", "ours_vjp_backward"),
     ]
     ratio = [
-        ("ours/igl C+M", "ours_over_igl"), ("ours/igl C", "ours_stiffness_over_igl_cotmatrix"),
+        ("ours/igl C+M", "ours_over_igl"), ("(of mins)", "ours_over_igl_min"),
+        ("ours/igl C", "ours_stiffness_over_igl_cotmatrix"),
         ("ours/igl M", "ours_mass_over_igl_massmatrix"), ("ours/robust_lap", "ours_over_robust_laplacian"),
         ("grad/fwd", "grad_over_forward"), ("VJP/fwd", "vjp_over_forward"),
     ]
@@ -189,7 +186,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--quick", action="store_true", help="one small mesh, few repeats (~30 s)")
     ap.add_argument("--results-dir", default=None, help="where to write the JSON (default benchmarks/results)")
     args = ap.parse_args(argv)
-    repeat, min_time = (3, 0.05) if args.quick else (9, 1.0)
+    repeat, min_time, rounds = (2, 0.1, 2) if args.quick else (3, 3.0, 3)
 
     t0 = time.perf_counter()
     # warm JAX up (backend start, first-dispatch costs) so first calls below measure compilation only
@@ -197,7 +194,7 @@ def main(argv: list[str] | None = None) -> dict:
     results = []
     for label, V, F in meshes(args.quick):
         print(f"{label}: {V.shape[0]} vertices, {F.shape[0]} faces ...", flush=True)
-        results.append(bench_size(label, V, F, repeat, min_time))
+        results.append(bench_size(label, V, F, repeat, min_time, rounds))
 
     big = results[-1]
     acceptance = {
@@ -213,7 +210,10 @@ def main(argv: list[str] | None = None) -> dict:
     payload = {
         "command": "python benchmarks/bench_operators.py" + (" --quick" if args.quick else ""),
         "quick": args.quick,
-        "settings": {"repeat": repeat, "min_time_s": min_time, "dtype": "float64", "check_rtol": CHECK_RTOL},
+        "settings": {
+            "repeat_per_round": repeat, "min_time_s": min_time, "rounds": rounds, "dtype": "float64",
+            "check_rtol": CHECK_RTOL,
+        },
         "results": results,
         "acceptance": acceptance,
         "total_wall_s": time.perf_counter() - t0,

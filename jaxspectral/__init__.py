@@ -29,3 +29,12 @@ from ._sparse import SymmetricSparse as SymmetricSparse
 from ._topology import Topology as Topology
 
 __version__ = "0.1.0"
+from ._eigsh import (
+    DENSE_MAX_N as DENSE_MAX_N,
+    EigshInfo as EigshInfo,
+    default_shift as default_shift,
+    eigsh as eigsh,
+    relative_residuals as relative_residuals,
+    spectrum as spectrum,
+)
+from ._eigvjp import attach_vjp as attach_vjp

@@ -1,0 +1,357 @@
+"""Smallest eigenpairs of ``C phi = lambda M phi``: dense, SciPy shift-invert (host callback) and LOBPCG, all
+differentiable through one custom VJP (:mod:`jaxspectral._eigvjp`)."""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+from collections import OrderedDict
+from typing import Any, Literal, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+from jaxtyping import Array, Bool, Float, Int
+
+from ._eigvjp import attach_vjp
+from ._mesh import Mesh
+from ._operators import MassType, laplacian
+from ._sparse import SparsityPattern, SymmetricSparse
+
+__all__ = ["EigshInfo", "eigsh", "spectrum", "relative_residuals", "default_shift", "DENSE_MAX_N"]
+
+Method = Literal["auto", "dense", "shift_invert", "lobpcg"]
+#: ``method="auto"`` uses the dense solver up to this many vertices.
+DENSE_MAX_N = 1500
+
+
+class EigshInfo(NamedTuple):
+    """Diagnostics of a solve (all JAX arrays, so they pass through ``jit``).
+
+    Attributes
+    ----------
+    iterations : int array
+        Solver iterations (0 for dense, ARPACK's count of operator applications is not exposed: -1).
+    residuals : (k,) float
+        Relative residuals ``||C phi - lambda M phi||_2 / ((|lambda| + shift) ||M phi||_2)``, see
+        :func:`relative_residuals`.
+    converged : (k,) bool
+        ``residuals <= tol``.
+    """
+
+    iterations: Int[Array, ""]
+    residuals: Float[Array, " k"]
+    converged: Bool[Array, " k"]
+
+
+def default_shift(M: SymmetricSparse) -> Array:
+    """Nullspace shift ``0.01 * 4 pi / area`` (1% of Weyl's estimate of ``lambda_1``), ``area = sum(M)``."""
+    area = jnp.sum(M.diag) + 2.0 * jnp.sum(M.offdiag)
+    return 0.01 * 4.0 * jnp.pi / area
+
+
+def relative_residuals(
+    C: SymmetricSparse, M: SymmetricSparse, evals: Float[Array, " k"], evecs: Float[Array, "n k"], shift=None
+) -> Float[Array, " k"]:
+    """``||C phi_i - lambda_i M phi_i||_2 / ((|lambda_i| + shift) ||M phi_i||_2)`` per pair.
+
+    The residual relative to the eigenvalue of the shifted problem ``(C + shift M) phi = (lambda + shift) M phi``;
+    ``shift`` defaults to :func:`default_shift` so the zero eigenvalue gets a meaningful scale.
+    """
+    shift = default_shift(M) if shift is None else shift
+    mphi = M @ evecs
+    r = C @ evecs - mphi * evals[None, :]
+    return jnp.linalg.norm(r, axis=0) / ((jnp.abs(evals) + shift) * jnp.linalg.norm(mphi, axis=0))
+
+
+def _fix_signs(evecs: Array) -> Array:
+    """Make the entry of largest magnitude of every column positive (deterministic sign convention)."""
+    idx = jnp.argmax(jnp.abs(evecs), axis=0)
+    s = jnp.sign(evecs[idx, jnp.arange(evecs.shape[1])])
+    return evecs * jnp.where(s == 0, 1.0, s)[None, :]
+
+
+# -- dense --------------------------------------------------------------------------------------------------------
+
+
+def _dense_full(C: SymmetricSparse, M: SymmetricSparse) -> tuple[Array, Array]:
+    """All eigenpairs, ascending, M-orthonormal (dense O(n^3); small meshes only)."""
+    Cd = C.todense()
+    if M.is_diagonal:
+        s = 1.0 / jnp.sqrt(M.diag)
+        S = Cd * s[:, None] * s[None, :]
+        w, U = jnp.linalg.eigh(0.5 * (S + S.T))
+        return w, U * s[:, None]
+    L = jnp.linalg.cholesky(M.todense())
+    tmp = jax.scipy.linalg.solve_triangular(L, Cd, lower=True)
+    S = jax.scipy.linalg.solve_triangular(L, tmp.T, lower=True)
+    w, U = jnp.linalg.eigh(0.5 * (S + S.T))
+    return w, jax.scipy.linalg.solve_triangular(L.T, U, lower=False)
+
+
+# -- shift-invert through SciPy ------------------------------------------------------------------------------------
+
+
+def _csr(pattern: SparsityPattern, diag: np.ndarray, off: np.ndarray) -> scipy.sparse.csr_matrix:
+    n = pattern.n
+    r, c = pattern.rows, pattern.cols
+    rows = np.concatenate([np.arange(n), r, c])
+    cols = np.concatenate([np.arange(n), c, r])
+    return scipy.sparse.csr_matrix((np.concatenate([diag, off, off]), (rows, cols)), shape=(n, n))
+
+
+def _scipy_eigsh(cp, mp, k, sigma, cd, co, md, mo):
+    Cs = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
+    Ms = _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
+    v0 = np.ones(cp.n) + np.linspace(0.0, 1.0, cp.n)  # deterministic start vector
+    w, U = scipy.sparse.linalg.eigsh(Cs.tocsc(), k=k, M=Ms.tocsc(), sigma=sigma, which="LM", v0=v0)
+    order = np.argsort(w)
+    return w[order].astype(cd.dtype), U[:, order].astype(cd.dtype)
+
+
+def _shift_invert(C: SymmetricSparse, M: SymmetricSparse, k: int, sigma: float) -> tuple[Array, Array]:
+    dtype = C.dtype
+    n = C.shape[0]
+    out = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, k), dtype))
+    fn = functools.partial(_scipy_eigsh, C.pattern, M.pattern, k, sigma)
+    return jax.pure_callback(fn, out, C.diag, C.offdiag, M.diag, M.offdiag, vmap_method="sequential")
+
+
+class _FactorCache:
+    """Host LU factors of ``C + shift M`` keyed by a digest of the values (a few reused across a backward pass)."""
+
+    def __init__(self, size: int = 4):
+        self.size = size
+        self.store: OrderedDict[str, Any] = OrderedDict()
+
+    def solve(self, cp, mp, cd, co, md, mo, shift, R):
+        h = hashlib.sha1()
+        for a in (cd, co, md, mo, shift):
+            h.update(np.ascontiguousarray(a).tobytes())
+        key = h.hexdigest()
+        lu = self.store.get(key)
+        if lu is None:
+            A = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
+            A = A + float(shift) * _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
+            lu = scipy.sparse.linalg.splu(A.tocsc())
+            self.store[key] = lu
+            while len(self.store) > self.size:
+                self.store.popitem(last=False)
+        else:
+            self.store.move_to_end(key)
+        R = np.asarray(R)
+        return lu.solve(R.astype(np.float64)).astype(R.dtype)
+
+
+_FACTORS = _FactorCache()
+
+
+def _host_shifted_solve(aux, R: Array) -> Array:
+    """``(C + shift M)^{-1} R`` by a cached host LU factorisation (preconditioner of the exact VJP)."""
+    C, M, shift = aux
+    fn = functools.partial(_FACTORS.solve, C.pattern, M.pattern)
+    return jax.pure_callback(
+        fn, jax.ShapeDtypeStruct(R.shape, R.dtype), C.diag, C.offdiag, M.diag, M.offdiag, shift, R,
+        vmap_method="sequential",
+    )
+
+
+def _apply_preconditioner(preconditioner, R: Array) -> Array:
+    return preconditioner(R)
+
+
+# -- checks ----------------------------------------------------------------------------------------------------------
+
+
+def _check_args(C: Any, M: Any, k: Any, method: str) -> None:
+    if not isinstance(C, SymmetricSparse) or not isinstance(M, SymmetricSparse):
+        raise TypeError(
+            f"stiffness and mass must be SymmetricSparse (from jaxspectral.laplacian); got {type(C).__name__}, "
+            f"{type(M).__name__}"
+        )
+    if C.shape != M.shape:
+        raise ValueError(f"stiffness {C.shape} and mass {M.shape} differ in shape")
+    n = C.shape[0]
+    if not isinstance(k, int | np.integer) or isinstance(k, bool):
+        raise TypeError(f"k must be a Python int (static), got {type(k).__name__}")
+    if not 1 <= k < n:
+        raise ValueError(f"k must satisfy 1 <= k < n = {n}; got k = {k}")
+    if method not in ("auto", "dense", "shift_invert", "lobpcg"):
+        raise ValueError(f"unknown method {method!r}; expected 'auto', 'dense', 'shift_invert' or 'lobpcg'")
+    concrete = not any(isinstance(x, jax.core.Tracer) for x in (C.diag, C.offdiag, M.diag, M.offdiag))
+    if concrete:
+        md = np.asarray(M.diag)
+        bad = np.flatnonzero(~(md > 0))
+        if bad.size:
+            raise ValueError(
+                f"mass matrix is not positive definite: diagonal entry {bad[0]} is {md[bad[0]]} ({bad.size} "
+                "non-positive); unreferenced vertices? see Mesh.remove_unreferenced()"
+            )
+        cd = np.asarray(C.diag)
+        bad = np.flatnonzero(cd < 0)
+        if bad.size:
+            raise ValueError(
+                f"stiffness is not positive semi-definite: diagonal entry {bad[0]} is {cd[bad[0]]} < 0; pass the "
+                "PSD stiffness (jaxspectral.laplacian, i.e. -igl.cotmatrix), not the negative cotangent matrix"
+            )
+
+
+def _choose(method: str, n: int, x0) -> str:
+    if method != "auto":
+        return method
+    if n <= DENSE_MAX_N:
+        return "dense"
+    if jax.default_backend() == "cpu" and x0 is None:
+        return "shift_invert"
+    return "lobpcg"
+
+
+# -- entry points ------------------------------------------------------------------------------------------------------
+
+
+def eigsh(
+    stiffness: SymmetricSparse,
+    mass: SymmetricSparse,
+    k: int,
+    method: Method = "auto",
+    *,
+    x0: Float[Array, "n b"] | None = None,
+    sigma: float = -0.01,
+    tol: float | None = None,
+    maxiter: int = 500,
+    preconditioner: Any = None,
+    guard: int | None = None,
+    vjp: Literal["exact", "truncated"] = "exact",
+    gap: float | None = None,
+    return_info: bool = False,
+    throw: bool = True,
+) -> tuple[Float[Array, " k"], Float[Array, "n k"]] | tuple[Float[Array, " k"], Float[Array, "n k"], EigshInfo]:
+    r"""The ``k`` smallest eigenpairs of ``stiffness @ phi = lambda * mass @ phi``, differentiable.
+
+    Parameters
+    ----------
+    stiffness, mass : SymmetricSparse, shape (n, n)
+        PSD stiffness ``C`` and positive definite mass ``M`` (e.g. from :func:`jaxspectral.laplacian`).
+    k : int
+        Number of pairs (static), ``1 <= k < n``.
+    method : {"auto", "dense", "shift_invert", "lobpcg"}
+        ``"dense"``: full ``eigh`` of ``M^{-1/2} C M^{-1/2}`` (diagonal M) or ``L^{-1} C L^{-T}`` (``M = L L^T``,
+        fem mass); O(n^3), for small meshes. ``"shift_invert"``: SciPy ``eigsh(C, k, M, sigma)`` (ARPACK +
+        SuperLU) through a host callback (CPU speed, float64 on the host). ``"lobpcg"``: the JAX LOBPCG solver
+        (runs on any device; warm-startable with ``x0``). ``"auto"``: dense for ``n <=`` :data:`DENSE_MAX_N`,
+        else shift-invert on the CPU backend when no ``x0`` is given, else LOBPCG.
+    x0 : (n, b) array, optional
+        LOBPCG starting block (``b >= k``, e.g. the previous optimisation step's eigenvectors); ignored by the
+        other methods.
+    sigma : float
+        Shift of the shift-invert method (the field's standard -0.01); any value below ``lambda_1`` works.
+    tol : float, optional
+        Convergence tolerance on :func:`relative_residuals` (default 1e-9 float64, 1e-4 float32).
+    maxiter, preconditioner, guard
+        LOBPCG controls: iteration cap; a preconditioner approximating ``(C + s M)^{-1}`` (pytree callable on
+        (n, b) blocks; default: host factorisation on CPU, AMG V-cycle on accelerators); guard vectors
+        (default ``max(4, k // 10)``).
+    vjp : {"exact", "truncated"}
+        Eigenvector cotangents with the out-of-subspace term solved (projected CG) or dropped.
+    gap : float, optional
+        Relative eigenvalue gap below which pairs are treated as one eigenspace in the VJP (default
+        ``sqrt(eps)``): see :mod:`jaxspectral._eigvjp`.
+    return_info : bool
+        Also return :class:`EigshInfo`.
+    throw : bool
+        Raise (also under ``jit``, via ``equinox.error_if``) if some pair did not converge. With
+        ``throw=False`` check ``info.converged``.
+
+    Returns
+    -------
+    evals : (k,) ascending. evecs : (n, k), ``evecs.T @ mass @ evecs == I``; each column's entry of largest
+    magnitude is positive (within a repeated eigenvalue the basis is arbitrary).
+
+    Notes
+    -----
+    Gradients never pass through the iterations: all methods share the custom VJP of
+    :func:`jaxspectral._eigvjp.attach_vjp`, whose cotangents live on the sparse patterns of ``C`` and ``M``.
+
+    Examples
+    --------
+    >>> import jaxspectral as js
+    >>> C, M = js.laplacian(js.shapes.icosphere(3))
+    >>> evals, evecs = js.eigsh(C, M, 4, method="dense")
+    >>> [round(float(x), 1) for x in evals]
+    [0.0, 2.0, 2.0, 2.0]
+    """
+    C, M = stiffness, mass
+    _check_args(C, M, k, method)
+    n = C.shape[0]
+    dtype = C.dtype
+    tol = (1e-9 if dtype == jnp.float64 else 1e-4) if tol is None else float(tol)
+    chosen = _choose(method, n, x0)
+    Cs, Ms = jax.lax.stop_gradient(C), jax.lax.stop_gradient(M)
+    shift = default_shift(Ms)
+    iterations = jnp.asarray(0)
+    if chosen == "dense":
+        w_all, U_all = _dense_full(Cs, Ms)
+        evals, evecs = w_all[:k], U_all[:, :k]
+        vjp_prec, aux = "dense", (w_all, U_all)
+    elif chosen == "shift_invert":
+        evals, evecs = _shift_invert(Cs, Ms, k, sigma)
+        vjp_prec, aux = _host_shifted_solve, (Cs, Ms, shift)
+    else:
+        from ._lobpcg import lobpcg
+
+        if preconditioner is None:
+            preconditioner = default_preconditioner(Cs, Ms)
+        b = k + (max(4, k // 10) if guard is None else int(guard))
+        b = min(b, n)
+        if x0 is None:
+            x0 = jax.random.normal(jax.random.key(0), (n, b), dtype)
+        elif x0.shape[1] < b:
+            extra = jax.random.normal(jax.random.key(1), (n, b - x0.shape[1]), dtype)
+            x0 = jnp.concatenate([jnp.asarray(x0, dtype), extra], axis=1)
+        res = lobpcg(Cs, Ms, jax.lax.stop_gradient(x0), k, preconditioner=preconditioner, shift=shift, tol=tol,
+                     maxiter=maxiter)
+        evals, evecs, iterations = res.eigenvalues, res.eigenvectors, res.iterations
+        vjp_prec, aux = _apply_preconditioner, preconditioner
+    evecs = _fix_signs(evecs)
+    residuals = relative_residuals(Cs, Ms, evals, evecs, shift)
+    converged = residuals <= tol
+    if throw:
+        evals = eqx.error_if(
+            evals, ~jnp.all(converged),
+            f"eigsh(method={chosen!r}) did not converge to tol={tol:g} for every pair: raise maxiter, use a "
+            "better preconditioner, or pass throw=False and inspect info.converged",
+        )
+    evals, evecs = attach_vjp(C, M, evals, evecs, mode=vjp, gap=gap, preconditioner=vjp_prec, aux=aux)
+    if return_info:
+        return evals, evecs, EigshInfo(iterations, residuals, converged)
+    return evals, evecs
+
+
+def default_preconditioner(C: SymmetricSparse, M: SymmetricSparse):
+    """LOBPCG default: host factorisation of ``C + s M`` on CPU, algebraic multigrid V-cycle in JAX elsewhere."""
+    from . import _precond
+
+    if jax.default_backend() == "cpu":
+        return _precond.FactorizedPreconditioner.build(C, M)
+    return _precond.AMGPreconditioner.build(C, M)
+
+
+def spectrum(
+    mesh: Mesh, k: int, mass: MassType = "lumped", method: Method = "auto", **kwargs: Any
+) -> tuple[Float[Array, " k"], Float[Array, "n k"]]:
+    """The ``k`` smallest Laplace-Beltrami eigenpairs of a mesh: :func:`laplacian` then :func:`eigsh`.
+
+    Differentiable with respect to ``mesh.vertices``; keyword arguments go to :func:`eigsh`.
+
+    Examples
+    --------
+    >>> import jaxspectral as js
+    >>> evals, evecs = js.spectrum(js.shapes.icosphere(3), 9)
+    >>> evecs.shape
+    (642, 9)
+    """
+    C, M = laplacian(mesh, mass=mass)
+    return eigsh(C, M, k, method, **kwargs)
