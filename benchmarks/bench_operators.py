@@ -99,20 +99,21 @@ def bench_size(label: str, V: np.ndarray, F: np.ndarray, repeat: int, min_time: 
     C, M = js.laplacian(mesh, mass="voronoi")
     check = check_against_igl(C, M, V, F)
 
-    # gradient of a scalar of every assembled value, and the pure backward pass
+    # gradient of a scalar of every assembled value, and the pure backward pass; the weights r are arguments,
+    # not closed-over constants (XLA would constant-fold through them and compile for seconds)
     rng = np.random.default_rng(0)
-    r1, r2, r3 = (jnp.asarray(rng.standard_normal(k)) for k in (C.offdiag.size, C.diag.size, M.diag.size))
+    r = tuple(jnp.asarray(rng.standard_normal(k)) for k in (C.offdiag.size, C.diag.size, M.diag.size))
 
     def forward(x):
         return js.laplacian(mesh.replace(vertices=x), mass="voronoi")
 
-    def loss(x):
+    def loss(x, r):
         c, m = forward(x)
-        return jnp.vdot(c.offdiag, r1) + jnp.vdot(c.diag, r2) + jnp.vdot(m.diag, r3)
+        return jnp.vdot(c.offdiag, r[0]) + jnp.vdot(c.diag, r[1]) + jnp.vdot(m.diag, r[2])
 
-    s.add_jax("ours_grad", jax.jit(jax.grad(loss)), v)
+    s.add_jax("ours_grad", jax.jit(jax.grad(loss)), v, r)
     _, vjp_fn = jax.vjp(forward, v)
-    ct = (js.SymmetricSparse(C.pattern, r2, r1), js.SymmetricSparse(M.pattern, r3, jnp.zeros_like(M.offdiag)))
+    ct = (js.SymmetricSparse(C.pattern, r[1], r[0]), js.SymmetricSparse(M.pattern, r[2], jnp.zeros_like(M.offdiag)))
     s.add_jax("ours_vjp_backward", jax.jit(lambda f, c: f(c)), vjp_fn, ct)
 
     s.add_host("igl_cot_mass", lambda: (igl.cotmatrix(V, F), igl.massmatrix(V, F, igl.MASSMATRIX_TYPE_VORONOI)))

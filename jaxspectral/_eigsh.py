@@ -39,7 +39,7 @@ class EigshInfo(NamedTuple):
         Relative residuals ``||C phi - lambda M phi||_2 / ((|lambda| + shift) ||M phi||_2)``, see
         :func:`relative_residuals`.
     converged : (k,) bool
-        ``residuals <= tol``.
+        ``residuals <= tol`` for the iterative methods; finite residuals for the dense (direct) method.
     """
 
     iterations: Int[Array, ""]
@@ -47,10 +47,19 @@ class EigshInfo(NamedTuple):
     converged: Bool[Array, " k"]
 
 
-def default_shift(M: SymmetricSparse) -> Array:
-    """Nullspace shift ``0.01 * 4 pi / area`` (1% of Weyl's estimate of ``lambda_1``), ``area = sum(M)``."""
+def default_shift(M: SymmetricSparse, C: SymmetricSparse | None = None) -> Array:
+    """Nullspace shift: ``max(0.01 * 4 pi / area, 1000 eps trace(C) / trace(M))``.
+
+    The first term is 1% of Weyl's estimate of ``lambda_1`` (``area = sum(M)``), so the shift scales with the
+    mesh. The second (used when ``C`` is given) is the round-off floor of applying ``C`` in the working
+    precision; it only matters in float32, where it keeps the zero eigenvalue's relative residual meaningful.
+    """
     area = jnp.sum(M.diag) + 2.0 * jnp.sum(M.offdiag)
-    return 0.01 * 4.0 * jnp.pi / area
+    shift = 0.01 * 4.0 * jnp.pi / area
+    if C is not None:
+        floor = 1e3 * jnp.finfo(C.dtype).eps * jnp.sum(C.diag) / jnp.sum(M.diag)
+        shift = jnp.maximum(shift, floor)
+    return shift
 
 
 def relative_residuals(
@@ -59,17 +68,21 @@ def relative_residuals(
     """``||C phi_i - lambda_i M phi_i||_2 / ((|lambda_i| + shift) ||M phi_i||_2)`` per pair.
 
     The residual relative to the eigenvalue of the shifted problem ``(C + shift M) phi = (lambda + shift) M phi``;
-    ``shift`` defaults to :func:`default_shift` so the zero eigenvalue gets a meaningful scale.
+    ``shift`` defaults to :func:`default_shift` (of ``M`` and ``C``) so the zero eigenvalue gets a meaningful
+    scale.
     """
-    shift = default_shift(M) if shift is None else shift
+    shift = default_shift(M, C) if shift is None else shift
     mphi = M @ evecs
     r = C @ evecs - mphi * evals[None, :]
     return jnp.linalg.norm(r, axis=0) / ((jnp.abs(evals) + shift) * jnp.linalg.norm(mphi, axis=0))
 
 
 def _fix_signs(evecs: Array) -> Array:
-    """Make the entry of largest magnitude of every column positive (deterministic sign convention)."""
-    idx = jnp.argmax(jnp.abs(evecs), axis=0)
+    """Sign convention: in every column, the first (lowest-index) entry whose magnitude is within 0.1% of the
+    column's largest magnitude is positive. The tolerance makes the choice stable across solvers on symmetric
+    shapes, where the largest magnitude is attained at mirror vertices with opposite signs."""
+    a = jnp.abs(evecs)
+    idx = jnp.argmax(a >= (1.0 - 1e-3) * jnp.max(a, axis=0, keepdims=True), axis=0)
     s = jnp.sign(evecs[idx, jnp.arange(evecs.shape[1])])
     return evecs * jnp.where(s == 0, 1.0, s)[None, :]
 
@@ -249,7 +262,8 @@ def eigsh(
     sigma : float
         Shift of the shift-invert method (the field's standard -0.01); any value below ``lambda_1`` works.
     tol : float, optional
-        Convergence tolerance on :func:`relative_residuals` (default 1e-9 float64, 1e-4 float32).
+        Convergence tolerance on :func:`relative_residuals` (default 1e-9 float64, 1e-3 float32: the float32
+        round-off floor of the residual is about ``eps lambda_max / lambda_i``, ~3e-4 on a 7k-vertex scan).
     maxiter, preconditioner, guard
         LOBPCG controls: iteration cap; a preconditioner approximating ``(C + s M)^{-1}`` (pytree callable on
         (n, b) blocks; default: host factorisation on CPU, AMG V-cycle on accelerators); guard vectors
@@ -268,7 +282,8 @@ def eigsh(
     Returns
     -------
     evals : (k,) ascending. evecs : (n, k), ``evecs.T @ mass @ evecs == I``; each column's entry of largest
-    magnitude is positive (within a repeated eigenvalue the basis is arbitrary).
+    magnitude is positive (ties within 0.1% go to the lowest vertex index; within a repeated eigenvalue the basis
+    is arbitrary).
 
     Notes
     -----
@@ -287,10 +302,10 @@ def eigsh(
     _check_args(C, M, k, method)
     n = C.shape[0]
     dtype = C.dtype
-    tol = (1e-9 if dtype == jnp.float64 else 1e-4) if tol is None else float(tol)
+    tol = (1e-9 if dtype == jnp.float64 else 1e-3) if tol is None else float(tol)
     chosen = _choose(method, n, x0)
     Cs, Ms = jax.lax.stop_gradient(C), jax.lax.stop_gradient(M)
-    shift = default_shift(Ms)
+    shift = default_shift(Ms, Cs)
     iterations = jnp.asarray(0)
     if chosen == "dense":
         w_all, U_all = _dense_full(Cs, Ms)
@@ -317,7 +332,8 @@ def eigsh(
         vjp_prec, aux = _apply_preconditioner, preconditioner
     evecs = _fix_signs(evecs)
     residuals = relative_residuals(Cs, Ms, evals, evecs, shift)
-    converged = residuals <= tol
+    # a direct method is backward stable but not iterated to ``tol``: it only fails on non-finite output
+    converged = jnp.isfinite(residuals) if chosen == "dense" else residuals <= tol
     if throw:
         evals = eqx.error_if(
             evals, ~jnp.all(converged),

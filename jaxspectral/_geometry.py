@@ -55,9 +55,17 @@ def squared_edge_lengths(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]
     Array, shape (m, 3)
         ``l2[f, k] = |v[faces[f, k+1]] - v[faces[f, k+2]]|^2``.
     """
-    p = vertices[faces]  # (m, 3, d)
-    e = p[:, _PREV] - p[:, _NEXT]
-    return jnp.sum(e * e, axis=-1)
+    # one gather per coordinate and static column slices: much faster on CPU than a fancy-indexed (m, 3, d) block
+    out = []
+    for k in range(3):
+        a, b = faces[:, (k + 1) % 3], faces[:, (k + 2) % 3]
+        d2 = 0.0
+        for d in range(vertices.shape[1]):
+            x = vertices[:, d]
+            diff = jnp.take(x, b) - jnp.take(x, a)
+            d2 = d2 + diff * diff
+        out.append(d2)
+    return jnp.stack(out, axis=-1)
 
 
 def face_areas_from_squared_lengths(l2: Float[Array, "m 3"]) -> Float[Array, " m"]:
@@ -66,8 +74,11 @@ def face_areas_from_squared_lengths(l2: Float[Array, "m 3"]) -> Float[Array, " m
     Returns 0 (with finite gradient) for degenerate triangles and for length triples violating the triangle
     inequality.
     """
-    s = jnp.sort(_safe_sqrt(l2), axis=-1)  # ascending: c <= b <= a
-    c, b, a = s[:, 0], s[:, 1], s[:, 2]
+    x, y, z = (_safe_sqrt(l2[:, k]) for k in range(3))
+    # three-element sorting network (a >= b >= c); cheaper than jnp.sort and with a cheaper backward pass
+    lo, hi = jnp.minimum(x, y), jnp.maximum(x, y)
+    c, mid = jnp.minimum(lo, z), jnp.maximum(lo, z)
+    b, a = jnp.minimum(mid, hi), jnp.maximum(mid, hi)
     prod = (a + (b + c)) * (c - (a - b)) * (c + (a - b)) * (a + (b - c))
     return 0.25 * _safe_sqrt(prod)
 

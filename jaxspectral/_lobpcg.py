@@ -163,10 +163,11 @@ def _sym(g: Array) -> Array:
     return 0.5 * (g + g.T)
 
 
-def _orthonormalize(w: Array, mw: Array, eps: float) -> tuple[Array, Array]:
+def _orthonormalize(w: Array, mw: Array, eps: float) -> tuple[Array, Array, Array]:
     """``M``-orthonormalize the columns of ``w`` (``mw = M w``): Cholesky-QR, SVQB with dropping as fallback.
 
-    Returns the new block (invalid columns exactly zero) and its validity flags (b,).
+    Returns the new block (invalid columns exactly zero), its validity flags (b,), and whether the Gram matrix was
+    well conditioned (scalar bool; if not, the caller repeats the pass).
     """
     g = _sym(w.T @ mw)
     d = jnp.diag(g)
@@ -195,7 +196,9 @@ def _orthonormalize(w: Array, mw: Array, eps: float) -> tuple[Array, Array]:
     ldiag = jnp.diag(lower)
     ok = jnp.all(jnp.isfinite(lower)) & (jnp.min(ldiag) ** 2 > jnp.sqrt(eps))
     coeff, keep = jax.lax.cond(ok, chol_branch, svqb_branch, None)
-    return w @ coeff, keep
+    # Well conditioned (cond < 1e2): the result is orthonormal to ~1e2 eps and needs no second pass.
+    good = ok & (jnp.min(ldiag) ** 2 > 1e-2)
+    return w @ coeff, keep, good
 
 
 def _orthonormalize_small(y: Array, basis: Array, eps: float) -> tuple[Array, Array]:
@@ -244,20 +247,26 @@ def _lobpcg_kernel(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Array,
     cmul = lambda v: _matmul(stiffness, v, True)
     mmul = lambda v: _matmul(mass, v, False)
 
-    def rayleigh_ritz(blocks_x, blocks_cx, valid):
-        """``eigh`` of ``S^T C S`` for an M-orthonormal basis whose invalid columns are zero."""
-        g = _sym(jnp.concatenate(blocks_x, axis=1).T @ jnp.concatenate(blocks_cx, axis=1))
-        both = valid[:, None] & valid[None, :]
-        g = jnp.where(both, g, 0.0)
+    def masked_eigh(g, valid):
+        """``eigh`` of a Gram matrix whose invalid rows/columns belong to zero basis columns: they are decoupled
+        exactly and given a diagonal above every valid Ritz value (the b-th smallest valid one is at most the
+        largest diagonal entry of the X block), so they are never among the first ``b``."""
+        g = jnp.where(valid[:, None] & valid[None, :], _sym(g), 0.0)
         big = jnp.maximum(2 * jnp.max(jnp.diag(g)), jnp.finfo(dtype).tiny * 1e10)
         g = g + jnp.diag(jnp.where(valid, 0.0, big))
-        return jnp.linalg.eigh(g)
+        m = g.shape[0]
+        eye = jnp.eye(m, dtype=dtype)
+        lower = jnp.linalg.cholesky(g + shift * eye)
+        linv = jax.scipy.linalg.solve_triangular(lower, eye, lower=True)
+        nu, z = jnp.linalg.eigh(_sym(linv.T @ linv))
+        z = z[:, ::-1]
+        theta = jnp.sum(z * (g @ z), axis=0)
+        return theta, z
 
     # Initial Rayleigh-Ritz on span(x0).
-    x, _ = _orthonormalize(x0, mmul(x0), eps)
-    x, _ = _orthonormalize(x, mmul(x), eps)
-    cx = cmul(x)
-    lam, z = rayleigh_ritz([x], [cx], jnp.ones(b, bool))
+    x, _, _ = _orthonormalize(x0, mmul(x0), eps)
+    x, _, _ = _orthonormalize(x, mmul(x), eps)
+    lam, z = masked_eigh(x.T @ cmul(x), jnp.ones(b, bool))
     x = x @ z
     cx, mx = cmul(x), mmul(x)
     _, rho = _residual(cx, mx, lam, shift)
@@ -268,6 +277,15 @@ def _lobpcg_kernel(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Array,
         wanted_done = jnp.all(s.rho[:k] < tol)
         return (s.it < maxiter) & ~wanted_done & jnp.all(jnp.isfinite(s.lam))
 
+    def project(w, q, mq):
+        """``w - Q Q^T M w`` and the smallest ratio of M-norms after/before over the non-zero columns."""
+        mw = mmul(w)
+        before = jnp.sum(w * mw, axis=0)
+        w = w - q @ (mq.T @ w)
+        after = jnp.sum(w * mmul(w), axis=0)
+        ratio = jnp.where(before > 0, after / jnp.where(before > 0, before, 1.0), 1.0)
+        return w, jnp.min(ratio)
+
     def body(s: _State) -> _State:
         r, rho = _residual(s.cx, s.mx, s.lam, shift)
         active = ~(rho < tol)  # soft locking: converged columns contribute no search direction
@@ -275,26 +293,36 @@ def _lobpcg_kernel(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Array,
         w = jnp.where(active[None, :], w, 0.0)
         q = jnp.concatenate([s.x, s.p], axis=1)
         mq = jnp.concatenate([s.mx, s.mp], axis=1)
-        w_valid = active
-        for _ in range(2):
-            w = w - q @ (mq.T @ w)
-            w, w_valid = _orthonormalize(w, mmul(w), eps)
-        cw, mw = cmul(w), mmul(w)
+        # First pass: project out [X, P], orthonormalize. A second pass only when the projection removed most of
+        # some column (squared M-norm ratio < 1e-2; otherwise one pass leaves an error ~ 10 eps).
+        w, ratio = project(w, q, mq)
+        w, w_valid, good = _orthonormalize(w, mmul(w), eps)
+
+        def second_pass(w):
+            w, _ = project(w, q, mq)
+            w, w_valid, _ = _orthonormalize(w, mmul(w), eps)
+            return w, w_valid
+
+        w, w_valid = jax.lax.cond((ratio < 1e-2) | ~good, second_pass, lambda w: (w, w_valid), w)
+        cw = cmul(w)
+        # Rayleigh-Ritz on S = [X, W, P]: S^T C S from blocks, X^T C X = diag(lam) (X are Ritz vectors).
+        basis = jnp.concatenate([s.x, w, s.p], axis=1)
+        g_wp = basis.T @ jnp.concatenate([cw, s.cp], axis=1)  # (3b, 2b): [X; W; P]^T [CW, CP]
+        g = jnp.concatenate([jnp.concatenate([jnp.diag(s.lam), g_wp[:b]], axis=1),
+                             jnp.concatenate([g_wp[:b].T, g_wp[b:]], axis=1)], axis=0)
         valid = jnp.concatenate([jnp.ones(b, bool), w_valid, s.p_valid])
-        theta, z = rayleigh_ritz([s.x, w, s.p], [s.cx, cw, s.cp], valid)
+        theta, z = masked_eigh(g, valid)
         zb = z[:, :b]
         lam = theta[:b]
-        basis = jnp.concatenate([s.x, w, s.p], axis=1)
-        cbasis = jnp.concatenate([s.cx, cw, s.cp], axis=1)
-        mbasis = jnp.concatenate([s.mx, mw, s.mp], axis=1)
-        x = basis @ zb
-        # P: the non-X part of the Ritz coefficients, orthonormalized against zb in the small space.
+        # P: the non-X part of the Ritz coefficients, orthonormalized against zb in the small space
+        # (Duersch et al. 2018): orthonormal and orthogonal to the new X by construction.
         y = jnp.concatenate([jnp.zeros((b, b), dtype), zb[b:]], axis=0)
         yp, p_valid = _orthonormalize_small(y, zb, eps)
-        p = basis @ yp
-        # Exact products for X (its residual decides convergence); implicit ones for P (only enters the basis).
+        xp = basis @ jnp.concatenate([zb, yp], axis=1)
+        x, p = xp[:, :b], xp[:, b:]
+        # Fresh sparse products (cheaper than updating them densely, and exact for the residual).
         cx, mx = cmul(x), mmul(x)
-        cp, mp = cbasis @ yp, mbasis @ yp
+        cp, mp = cmul(p), mmul(p)
         _, rho = _residual(cx, mx, lam, shift)
         return _State(x, cx, mx, p, cp, mp, p_valid, lam, rho, s.it + 1)
 

@@ -26,4 +26,5 @@ def test_bench_operators_quick(tmp_path):
     for key in ("ours_voronoi", "ours_grad", "ours_vjp_backward", "igl_cot_mass", "robust_laplacian", "build_mesh"):
         t = res["timings"][key]
         assert t["median_s"] > 0 and t["first_s"] > 0
-    assert set(res["ratios"]) >= {"ours_over_igl", "ours_over_robust_laplacian", "grad_over_forward", "vjp_over_forward"}
+    expected = {"ours_over_igl", "ours_over_robust_laplacian", "grad_over_forward", "vjp_over_forward"}
+    assert set(res["ratios"]) >= expected

@@ -1,0 +1,231 @@
+"""eigsh: accuracy against SciPy, the shared custom VJP against finite differences, repeated eigenvalues,
+disconnected and boundary meshes, errors."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jax.test_util
+import numpy as np
+import pytest
+import scipy.sparse.linalg
+
+import jaxspectral as js
+
+METHODS = ("dense", "shift_invert", "lobpcg")
+
+
+def _scipy_reference(C, M, k):
+    w, U = scipy.sparse.linalg.eigsh(C.to_scipy().tocsc(), k=k, M=M.to_scipy().tocsc(), sigma=-0.01)
+    return np.sort(w)
+
+
+def _check_pairs(C, M, w, U, ref, rtol=1e-8, orth=1e-8, res=1e-8):
+    w, U = np.asarray(w), np.asarray(U)
+    nz = np.abs(ref) > 1e-8
+    np.testing.assert_allclose(w[nz], ref[nz], rtol=rtol)
+    np.testing.assert_allclose(w[~nz], 0.0, atol=1e-8)
+    Ms = M.to_scipy()
+    assert np.abs(U.T @ (Ms @ U) - np.eye(U.shape[1])).max() < orth
+    assert float(jnp.max(js.relative_residuals(C, M, jnp.asarray(w), jnp.asarray(U)))) < res
+
+
+# -- accuracy -------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("mass", ["lumped", "fem"])
+def test_small_mesh_all_methods(method, mass):
+    mesh = js.shapes.torus(30, 12)  # 360 vertices
+    C, M = js.laplacian(mesh, mass=mass)
+    w, U, info = js.eigsh(C, M, 20, method=method, return_info=True)
+    _check_pairs(C, M, w, U, _scipy_reference(C, M, 20))
+    assert bool(jnp.all(info.converged))
+    assert np.all(np.diff(np.asarray(w)) >= -1e-12)
+
+
+@pytest.mark.parametrize("method", ["shift_invert", "lobpcg"])
+def test_cat_k100_matches_scipy(cat, method):
+    C, M = js.laplacian(cat)
+    w, U = js.eigsh(C, M, 100, method=method)
+    _check_pairs(C, M, w, U, _scipy_reference(C, M, 100))
+
+
+@pytest.mark.slow
+def test_cat_k100_dense_matches_scipy(cat):
+    C, M = js.laplacian(cat)
+    w, U = js.eigsh(C, M, 100, method="dense")
+    _check_pairs(C, M, w, U, _scipy_reference(C, M, 100))
+
+
+def test_sign_convention_and_determinism():
+    C, M = js.laplacian(js.shapes.ellipsoid(2))
+    _, U1 = js.eigsh(C, M, 8, method="dense")
+    _, U2 = js.eigsh(C, M, 8, method="shift_invert")
+    a = np.abs(np.asarray(U1))
+    idx = np.argmax(a >= 0.999 * a.max(axis=0), axis=0)
+    assert (np.asarray(U1)[idx, np.arange(8)] > 0).all()
+    # ellipsoid spectrum is simple: vectors agree up to the (fixed) sign
+    np.testing.assert_allclose(np.asarray(U1), np.asarray(U2), atol=1e-7)
+
+
+def test_sphere_multiplicities():
+    C, M = js.laplacian(js.shapes.icosphere(3))
+    w, _ = js.eigsh(C, M, 16, method="dense")
+    np.testing.assert_allclose(w, np.repeat([0.0, 2.0, 6.0, 12.0], [1, 3, 5, 7]), atol=0.25)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_disconnected_and_boundary(method):
+    a = js.shapes.icosphere(2)
+    two = js.Mesh(np.vstack([a.vertices, np.asarray(a.vertices) * 2 + 5.0]),
+                  np.vstack([a.faces, a.faces + a.n_vertices]))
+    C, M = js.laplacian(two)
+    w, U = js.eigsh(C, M, 6, method=method)
+    np.testing.assert_allclose(w[:2], 0.0, atol=1e-8)
+    np.testing.assert_allclose(w[2:5], 2 / 4.0, rtol=0.05)  # l = 1 of the radius-2 sphere
+    _check_pairs(C, M, w, U, _scipy_reference(C, M, 6))
+    sq = js.shapes.square(20)
+    C, M = js.laplacian(sq, mass="fem")
+    w, _ = js.eigsh(C, M, 6, method=method)
+    np.testing.assert_allclose(w, np.pi**2 * np.array([0, 1, 1, 2, 4, 4]), rtol=0.03, atol=1e-8)
+
+
+def test_float32():
+    mesh = js.shapes.torus(30, 12, dtype="float32")
+    C, M = js.laplacian(mesh)
+    ref = _scipy_reference(C.astype(jnp.float64), M.astype(jnp.float64), 10)
+    for method in METHODS:
+        w, U = js.eigsh(C, M, 10, method=method)
+        assert w.dtype == jnp.float32 and U.dtype == jnp.float32
+        np.testing.assert_allclose(w[1:], ref[1:], rtol=1e-3)
+
+
+def test_jit_static_k():
+    C, M = js.laplacian(js.shapes.icosphere(2))
+    f = jax.jit(lambda C, M: js.eigsh(C, M, 5, method="dense")[0])
+    g = jax.jit(lambda C, M: js.eigsh(C, M, 5, method="shift_invert")[0])
+    np.testing.assert_allclose(f(C, M), g(C, M), rtol=1e-9, atol=1e-10)
+
+
+# -- errors ----------------------------------------------------------------------------------------------------------
+
+
+def test_bad_arguments():
+    C, M = js.laplacian(js.shapes.icosphere(1))
+    with pytest.raises(ValueError, match="1 <= k < n = 42"):
+        js.eigsh(C, M, 42)
+    with pytest.raises(ValueError, match="differ in shape"):
+        js.eigsh(C, js.laplacian(js.shapes.icosphere(2))[1], 4)
+    with pytest.raises(ValueError, match="not positive semi-definite"):
+        js.eigsh(-C, M, 4)
+    with pytest.raises(ValueError, match="mass matrix is not positive definite: diagonal entry 3"):
+        js.eigsh(C, js.SymmetricSparse(M.pattern, M.diag.at[3].set(0.0), M.offdiag), 4)
+    with pytest.raises(ValueError, match="unknown method"):
+        js.eigsh(C, M, 4, method="arpack")
+    with pytest.raises(TypeError, match="SymmetricSparse"):
+        js.eigsh(C.todense(), M, 4)
+
+
+def test_non_convergence_is_reported():
+    C, M = js.laplacian(js.shapes.torus(30, 12))
+    with pytest.raises(Exception, match="did not converge"):
+        jax.block_until_ready(js.eigsh(C, M, 10, method="lobpcg", maxiter=2))
+    w, U, info = js.eigsh(C, M, 10, method="lobpcg", maxiter=2, throw=False, return_info=True)
+    assert not bool(jnp.all(info.converged))
+
+
+# -- gradients ---------------------------------------------------------------------------------------------------------
+
+
+def _fd_check(loss, v0, rtol, seeds=(0, 1), h=1e-5):
+    g = jax.grad(loss)(v0)
+    assert np.isfinite(np.asarray(g)).all()
+    for s in seeds:
+        d = jnp.asarray(np.random.default_rng(s).standard_normal(v0.shape))
+        fd = (loss(v0 + h * d) - loss(v0 - h * d)) / (2 * h)
+        np.testing.assert_allclose(jnp.vdot(g, d), fd, rtol=rtol)
+    return g
+
+
+def _losses(mesh, k, method, mass="lumped", vjp="exact"):
+    weights = jnp.asarray(np.random.default_rng(7).uniform(size=mesh.n_vertices))
+
+    def eig_loss(v):
+        w, _ = js.spectrum(mesh.replace(vertices=v), k, mass=mass, method=method, vjp=vjp)
+        return jnp.sum(w / jnp.arange(1, k + 1))
+
+    def heat_loss(v):
+        w, U = js.spectrum(mesh.replace(vertices=v), k, mass=mass, method=method, vjp=vjp)
+        return jnp.sum(jnp.exp(-0.1 * w)[None, :] * U**2 * weights[:, None])
+
+    return eig_loss, heat_loss
+
+
+@pytest.mark.parametrize("mass", ["lumped", "voronoi", "fem"])
+def test_dense_vjp_matches_central_differences(mass):
+    mesh = js.shapes.ellipsoid(1)
+    eig_loss, heat_loss = _losses(mesh, 8, "dense", mass)
+    _fd_check(eig_loss, mesh.vertices, 1e-6)
+    _fd_check(heat_loss, mesh.vertices, 1e-6)
+    jax.test_util.check_grads(heat_loss, (mesh.vertices,), order=1, modes=["rev"], eps=1e-5)
+
+
+def test_iterative_exact_vjp_equals_dense(shared_data):
+    root = shared_data / "isospectralization" / "round_cuber_1000"
+    mesh = js.Mesh(np.loadtxt(root / "mesh.vert"), np.loadtxt(root / "mesh.triv", dtype=np.int64) - 1)
+    grads = {}
+    for method in METHODS:
+        for vjp in ("exact", "truncated"):
+            _, heat_loss = _losses(mesh, 20, method, vjp=vjp)
+            grads[method, vjp] = np.asarray(jax.grad(heat_loss)(mesh.vertices))
+    ref = grads["dense", "exact"]
+    scale = np.abs(ref).max()
+    for method in ("shift_invert", "lobpcg"):
+        assert np.abs(grads[method, "exact"] - ref).max() < 1e-6 * scale
+    # the truncated mode drops the out-of-subspace term: a measurable, reported difference
+    trunc_err = np.abs(grads["dense", "truncated"] - ref).max() / scale
+    assert trunc_err > 1e-3
+    np.testing.assert_allclose(grads["lobpcg", "truncated"], grads["dense", "truncated"], atol=1e-6 * scale)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_repeated_eigenvalues_sphere(method):
+    """Clusters 1, 3, 5, 7 on an icosphere: cluster-invariant losses get finite, correct gradients."""
+    mesh = js.shapes.icosphere(2)
+    k = 16
+    weights = jnp.asarray(np.random.default_rng(3).uniform(size=mesh.n_vertices))
+
+    def eig_sum(v):
+        return jnp.sum(js.spectrum(mesh.replace(vertices=v), k, method=method)[0])
+
+    def heat(v):
+        w, U = js.spectrum(mesh.replace(vertices=v), k, method=method)
+        return jnp.sum(jnp.exp(-0.3 * w)[None, :] * U**2 * weights[:, None])
+
+    _fd_check(eig_sum, mesh.vertices, 1e-4)
+    _fd_check(heat, mesh.vertices, 1e-4)
+
+
+def test_eigh_autodiff_fails_where_ours_does_not():
+    mesh = js.shapes.icosphere(2)
+    weights = jnp.asarray(np.random.default_rng(3).uniform(size=mesh.n_vertices))
+
+    def heat_eigh(v):
+        C, M = js.laplacian(mesh.replace(vertices=v))
+        s = 1 / jnp.sqrt(M.diag)
+        w, U = jnp.linalg.eigh(C.todense() * s[:, None] * s[None, :])
+        U = U[:, :16] * s[:, None]
+        return jnp.sum(jnp.exp(-0.3 * w[:16])[None, :] * U**2 * weights[:, None])
+
+    def heat_ours(v):
+        w, U = js.spectrum(mesh.replace(vertices=v), 16, method="dense")
+        return jnp.sum(jnp.exp(-0.3 * w)[None, :] * U**2 * weights[:, None])
+
+    g_eigh = np.asarray(jax.grad(heat_eigh)(mesh.vertices))
+    _fd_check(heat_ours, mesh.vertices, 1e-4)  # finite and correct
+    # jnp.linalg.eigh differentiates 1 / (lambda_i - lambda_j) inside each cluster: NaN or garbage
+    d = jnp.asarray(np.random.default_rng(0).standard_normal(mesh.vertices.shape))
+    h = 1e-5
+    fd = float((heat_eigh(mesh.vertices + h * d) - heat_eigh(mesh.vertices - h * d)) / (2 * h))
+    assert (not np.isfinite(g_eigh).all()) or abs(float(np.vdot(g_eigh, d)) - fd) > 1e-2 * abs(fd)
