@@ -163,22 +163,36 @@ def _sym(g: Array) -> Array:
     return 0.5 * (g + g.T)
 
 
+def _normalize(w: Array, mw: Array) -> tuple[Array, Array]:
+    """Scale the columns of ``w`` (and ``mw = M w``) to unit ``M``-norm; zero columns stay zero."""
+    d = jnp.sum(w * mw, axis=0)
+    scale = jnp.where(d > 0, 1.0 / jnp.sqrt(jnp.where(d > 0, d, 1.0)), 0.0)
+    return w * scale[None, :], mw * scale[None, :]
+
+
+def _drop_tol(eps: float) -> float:
+    """A column whose squared norm fell below this fraction of its own norm before a projection is dropped
+    (``1e4 eps``: the retained part keeps ~1e-10 relative accuracy in float64)."""
+    return 1e4 * eps
+
+
 def _orthonormalize(w: Array, mw: Array, eps: float) -> tuple[Array, Array, Array]:
     """``M``-orthonormalize the columns of ``w`` (``mw = M w``): Cholesky-QR, SVQB with dropping as fallback.
 
-    Returns the new block (invalid columns exactly zero), its validity flags (b,), and whether the Gram matrix was
+    The columns must have had unit ``M``-norm before the projection that preceded this call (or be zero): a column
+    is dropped when its squared norm is below :func:`_drop_tol`, i.e. by its *own* loss in the projection, never
+    relative to the other columns (a nearly converged vector has a tiny residual but a useful direction).
+
+    Returns the new block (dropped columns exactly zero), its validity flags (b,), and whether the Gram matrix was
     well conditioned (scalar bool; if not, the caller repeats the pass).
     """
     g = _sym(w.T @ mw)
     d = jnp.diag(g)
-    dmax = jnp.max(d)
-    valid = d > eps * dmax
+    valid = d > _drop_tol(eps)
     dinv = jnp.where(valid, 1.0 / jnp.sqrt(jnp.where(valid, d, 1.0)), 0.0)
-    gs = dinv[:, None] * g * dinv[None, :]
+    gs = jnp.where(valid[:, None] & valid[None, :], dinv[:, None] * g * dinv[None, :], 0.0)
     eye = jnp.eye(g.shape[0], dtype=g.dtype)
-    both = valid[:, None] & valid[None, :]
-    gs = jnp.where(both, gs, 0.0)
-
+    # Dropped columns get a unit diagonal: Cholesky keeps them exactly decoupled (zero in, zero out).
     lower = jnp.linalg.cholesky(gs + jnp.where(valid, 0.0, 1.0) * eye)
 
     def chol_branch(_):
@@ -186,13 +200,14 @@ def _orthonormalize(w: Array, mw: Array, eps: float) -> tuple[Array, Array, Arra
         return dinv[:, None] * coeff, valid
 
     def svqb_branch(_):
+        # Dropped columns have a zero row/column here, hence a zero eigenvalue, and are dropped again.
         lam, vec = jnp.linalg.eigh(gs)
         keep = lam > 10 * eps * jnp.max(lam)
         scale = jnp.where(keep, 1.0 / jnp.sqrt(jnp.where(keep, lam, 1.0)), 0.0)
         return dinv[:, None] * vec * scale[None, :], keep
 
     # Accept Cholesky-QR when the scaled Gram matrix has condition number below ~1/sqrt(eps): one pass then leaves
-    # an orthogonality error ~ eps * cond <= sqrt(eps), which the second pass removes.
+    # an orthogonality error ~ eps * cond <= sqrt(eps), which a second pass removes.
     ldiag = jnp.diag(lower)
     ok = jnp.all(jnp.isfinite(lower)) & (jnp.min(ldiag) ** 2 > jnp.sqrt(eps))
     coeff, keep = jax.lax.cond(ok, chol_branch, svqb_branch, None)
@@ -203,15 +218,21 @@ def _orthonormalize(w: Array, mw: Array, eps: float) -> tuple[Array, Array, Arra
 
 def _orthonormalize_small(y: Array, basis: Array, eps: float) -> tuple[Array, Array]:
     """Euclidean: orthonormalize the columns of ``y`` (m, b) against the orthonormal ``basis`` (m, b) and among
-    themselves (two passes of projection + SVQB with dropping). Invalid columns are exactly zero."""
+    themselves (two passes of normalization, projection and SVQB with dropping). Dropped columns are exactly zero.
+    Columns are normalized first, so a small update (nearly converged vector) keeps its direction."""
     keep = jnp.ones(y.shape[1], bool)
     for _ in range(2):
+        y, _ = _normalize(y, y)
         y = y - basis @ (basis.T @ y)
         g = _sym(y.T @ y)
-        lam, vec = jnp.linalg.eigh(g)
-        keep = lam > 100 * eps * jnp.maximum(jnp.max(lam), 1.0)
+        d = jnp.diag(g)
+        valid = d > _drop_tol(eps)
+        dinv = jnp.where(valid, 1.0 / jnp.sqrt(jnp.where(valid, d, 1.0)), 0.0)
+        gs = jnp.where(valid[:, None] & valid[None, :], dinv[:, None] * g * dinv[None, :], 0.0)
+        lam, vec = jnp.linalg.eigh(gs)
+        keep = lam > 10 * eps * jnp.maximum(jnp.max(lam), 1.0)
         scale = jnp.where(keep, 1.0 / jnp.sqrt(jnp.where(keep, lam, 1.0)), 0.0)
-        y = y @ (vec * scale[None, :])
+        y = y @ (dinv[:, None] * vec * scale[None, :])
     return y, keep
 
 
@@ -264,7 +285,8 @@ def _lobpcg_kernel(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Array,
         return theta, z
 
     # Initial Rayleigh-Ritz on span(x0).
-    x, _, _ = _orthonormalize(x0, mmul(x0), eps)
+    x, mx = _normalize(x0, mmul(x0))
+    x, _, _ = _orthonormalize(x, mx, eps)
     x, _, _ = _orthonormalize(x, mmul(x), eps)
     lam, z = masked_eigh(x.T @ cmul(x), jnp.ones(b, bool))
     x = x @ z
@@ -278,19 +300,19 @@ def _lobpcg_kernel(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Array,
         return (s.it < maxiter) & ~wanted_done & jnp.all(jnp.isfinite(s.lam))
 
     def project(w, q, mq):
-        """``w - Q Q^T M w`` and the smallest ratio of M-norms after/before over the non-zero columns."""
-        mw = mmul(w)
-        before = jnp.sum(w * mw, axis=0)
+        """``w - Q Q^T M w`` for unit-norm or zero columns ``w``; also the smallest squared M-norm left over the
+        non-zero columns (how much of a column the projection removed)."""
+        nonzero = jnp.any(w != 0, axis=0)
         w = w - q @ (mq.T @ w)
-        after = jnp.sum(w * mmul(w), axis=0)
-        ratio = jnp.where(before > 0, after / jnp.where(before > 0, before, 1.0), 1.0)
-        return w, jnp.min(ratio)
+        left = jnp.sum(w * mmul(w), axis=0)
+        return w, jnp.min(jnp.where(nonzero, left, 1.0))
 
     def body(s: _State) -> _State:
         r, rho = _residual(s.cx, s.mx, s.lam, shift)
         active = ~(rho < tol)  # soft locking: converged columns contribute no search direction
         w = precond(jnp.where(active[None, :], r, 0.0))
         w = jnp.where(active[None, :], w, 0.0)
+        w, _ = _normalize(w, mmul(w))
         q = jnp.concatenate([s.x, s.p], axis=1)
         mq = jnp.concatenate([s.mx, s.mp], axis=1)
         # First pass: project out [X, P], orthonormalize. A second pass only when the projection removed most of
@@ -299,7 +321,7 @@ def _lobpcg_kernel(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Array,
         w, w_valid, good = _orthonormalize(w, mmul(w), eps)
 
         def second_pass(w):
-            w, _ = project(w, q, mq)
+            w, _ = project(w, q, mq)  # columns are orthonormal now
             w, w_valid, _ = _orthonormalize(w, mmul(w), eps)
             return w, w_valid
 
@@ -312,11 +334,13 @@ def _lobpcg_kernel(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Array,
                              jnp.concatenate([g_wp[:b].T, g_wp[b:]], axis=1)], axis=0)
         valid = jnp.concatenate([jnp.ones(b, bool), w_valid, s.p_valid])
         theta, z = masked_eigh(g, valid)
-        zb = z[:, :b]
+        # Rows of invalid (zero) basis columns are exactly decoupled; clear their round-off so that the small-space
+        # orthonormalization below stays an M-orthonormalization of the actual vectors.
+        zb = jnp.where(valid[:, None], z[:, :b], 0.0)
         lam = theta[:b]
         # P: the non-X part of the Ritz coefficients, orthonormalized against zb in the small space
         # (Duersch et al. 2018): orthonormal and orthogonal to the new X by construction.
-        y = jnp.concatenate([jnp.zeros((b, b), dtype), zb[b:]], axis=0)
+        y = jnp.concatenate([jnp.zeros((b, b), dtype), zb[b:]], axis=0)  # invalid rows are zero
         yp, p_valid = _orthonormalize_small(y, zb, eps)
         xp = basis @ jnp.concatenate([zb, yp], axis=1)
         x, p = xp[:, :b], xp[:, b:]
