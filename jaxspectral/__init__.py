@@ -1,6 +1,13 @@
 """jaxspectral: differentiable spectral geometry on triangle meshes, in JAX."""
 
 from . import shapes as shapes
+from ._eigsh import DENSE_MAX_N as DENSE_MAX_N
+from ._eigsh import EigshInfo as EigshInfo
+from ._eigsh import default_shift as default_shift
+from ._eigsh import eigsh as eigsh
+from ._eigsh import relative_residuals as relative_residuals
+from ._eigsh import spectrum as spectrum
+from ._eigvjp import attach_vjp as attach_vjp
 from ._errors import MeshError as MeshError
 from ._errors import MeshWarning as MeshWarning
 from ._geometry import cotangents_from_squared_lengths as cotangents_from_squared_lengths
@@ -29,12 +36,3 @@ from ._sparse import SymmetricSparse as SymmetricSparse
 from ._topology import Topology as Topology
 
 __version__ = "0.1.0"
-from ._eigsh import (
-    DENSE_MAX_N as DENSE_MAX_N,
-    EigshInfo as EigshInfo,
-    default_shift as default_shift,
-    eigsh as eigsh,
-    relative_residuals as relative_residuals,
-    spectrum as spectrum,
-)
-from ._eigvjp import attach_vjp as attach_vjp
