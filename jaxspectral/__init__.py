@@ -1,6 +1,27 @@
 """jaxspectral: differentiable spectral geometry on triangle meshes, in JAX."""
 
 from . import shapes as shapes
+from ._descriptors import diffusion_distance as diffusion_distance
+from ._descriptors import fiedler_segmentation as fiedler_segmentation
+from ._descriptors import fiedler_vector as fiedler_vector
+from ._descriptors import gps as gps
+from ._descriptors import heat_diffusion as heat_diffusion
+from ._descriptors import heat_kernel as heat_kernel
+from ._descriptors import hks as hks
+from ._descriptors import hks_landmarks as hks_landmarks
+from ._descriptors import hks_times as hks_times
+from ._descriptors import lowpass as lowpass
+from ._descriptors import nonzero_mask as nonzero_mask
+from ._descriptors import normalize_descriptors as normalize_descriptors
+from ._descriptors import project as project
+from ._descriptors import reconstruct as reconstruct
+from ._descriptors import shape_dna as shape_dna
+from ._descriptors import sihks as sihks
+from ._descriptors import spectral_embedding as spectral_embedding
+from ._descriptors import subsample_columns as subsample_columns
+from ._descriptors import wks as wks
+from ._descriptors import wks_energies as wks_energies
+from ._descriptors import wks_landmarks as wks_landmarks
 from ._eigsh import DENSE_MAX_N as DENSE_MAX_N
 from ._eigsh import EigshInfo as EigshInfo
 from ._eigsh import default_shift as default_shift
