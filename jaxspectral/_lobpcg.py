@@ -73,6 +73,8 @@ class LobpcgResult(eqx.Module):
         ``rho_i = ||C x_i - lambda_i M x_i|| / ((lambda_i + shift) ||M x_i||)``.
     converged : Array, bool, shape (k,)
         ``residuals < tol``.
+    block : Array, float, shape (n, b)
+        All ``b`` final Ritz vectors (``M``-orthonormal, guard columns included): the warm start for a nearby problem.
     """
 
     eigenvalues: Float[Array, " k"]
@@ -80,6 +82,7 @@ class LobpcgResult(eqx.Module):
     iterations: Int[Array, ""]
     residuals: Float[Array, " k"]
     converged: Bool[Array, " k"]
+    block: Float[Array, "n b"]
 
 
 def default_tol(dtype) -> float:
@@ -360,7 +363,7 @@ def _lobpcg_kernel(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Array,
     order = jnp.argsort(lam)
     lam, xk, cxk, mxk = lam[order], xk[:, order], cxk[:, order], mxk[:, order]
     _, rho = _residual(cxk, mxk, lam, shift)
-    return LobpcgResult(lam, xk, state.it, rho, rho < tol)
+    return LobpcgResult(lam, xk, state.it, rho, rho < tol, state.x)
 
 
 def lobpcg(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Float[Array, "n b"], k: int, *,
@@ -395,7 +398,7 @@ def lobpcg(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Float[Array, "
     -------
     LobpcgResult
         ``eigenvalues (k,)`` ascending (unshifted), ``eigenvectors (n, k)`` M-orthonormal, ``iterations``,
-        ``residuals (k,)``, ``converged (k,)``. Non-convergence is reported in ``converged``, never raised.
+        ``residuals (k,)``, ``converged (k,)``, ``block (n, b)`` (warm start). Non-convergence is reported in ``converged``, never raised.
 
     Notes
     -----
