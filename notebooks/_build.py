@@ -15,7 +15,6 @@ from pathlib import Path
 import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
-import matplotlib
 import matplotlib.pyplot as plt
 import numpy as np
 
@@ -48,8 +47,9 @@ area = float(mesh.total_area)
 ax = jsp.plot_spectrum(evals, reference=4 * np.pi * np.arange(k) / area, label="lambda_i")
 ax.set_title("spectrum vs Weyl's law");'''),
     new_markdown_cell("## Eigenfunctions"),
-    new_code_cell('''fig = jsp.plot_fields(mesh, [evecs[:, i] for i in (1, 2, 3, 10)], [f"phi_{i}" for i in (1, 2, 3, 10)],
-                      view=(15, -60), up=up, cmap="coolwarm")'''),
+    new_code_cell('''idx = (1, 2, 3, 10)
+fig = jsp.plot_fields(mesh, [evecs[:, i] for i in idx], [f"phi_{i}" for i in idx], view=(15, -60), up=up,
+                      cmap="coolwarm")'''),
     new_markdown_cell("""## Heat and wave kernel signatures
 Default samplings as in Sun et al. 2009 (times) and Aubry et al. 2011 (energies, sigma); both equal pyFM's
 `HKS` / `WKS` given the same eigenpairs. Small times see local curvature, large times the global shape."""),
@@ -66,7 +66,7 @@ Project the coordinates on the first `k` eigenfunctions, `Phi_k Phi_k^T M x`, an
     new_code_cell('''ks = (5, 20, 60) if QUICK else (5, 20, 100, 200)
 shapes = [mesh.replace(vertices=js.lowpass(mesh.vertices, evecs, M, kk)) for kk in ks]
 fig = plt.figure(figsize=(3 * len(ks), 3))
-for i, (kk, m) in enumerate(zip(ks, shapes)):
+for i, (kk, m) in enumerate(zip(ks, shapes, strict=True)):
     jsp.plot_mesh(m, None, fig.add_subplot(1, len(ks), i + 1, projection="3d"), view=(15, -60), up=up,
                   title=f"k = {kk}")'''),
     new_markdown_cell("""## Fiedler segmentation
@@ -76,8 +76,8 @@ print("fraction of area in part 1:", float(jnp.sum(M.diag * labels) / jnp.sum(M.
 fig = jsp.plot_fields(mesh, [js.fiedler_vector(evals, evecs), labels], ["Fiedler vector", "two-way cut"],
                       view=(15, -60), up=up, cmap="coolwarm")'''),
     new_markdown_cell("""## Gradients
-Everything above is differentiable with respect to the vertices: here, how to move the vertices to increase the
-heat kernel signature at one time everywhere (through the eigensolver's custom VJP)."""),
+Everything above is differentiable with respect to the vertices: here, how to move the vertices to increase
+the heat kernel signature at one time everywhere (through the eigensolver's custom VJP)."""),
     new_code_cell('''def loss(v):
     w, U = js.spectrum(mesh.replace(vertices=v), 30)
     return jnp.sum(js.hks(w, U, times[50:51], scaled=False))
