@@ -1,6 +1,11 @@
 """jaxspectral: differentiable spectral geometry on triangle meshes, in JAX."""
 
+from . import datasets as datasets
 from . import shapes as shapes
+from ._conversions import fmap_to_p2p as fmap_to_p2p
+from ._conversions import nearest_neighbors as nearest_neighbors
+from ._conversions import p2p_to_fmap as p2p_to_fmap
+from ._conversions import soft_p2p as soft_p2p
 from ._descriptors import diffusion_distance as diffusion_distance
 from ._descriptors import fiedler_segmentation as fiedler_segmentation
 from ._descriptors import fiedler_vector as fiedler_vector
@@ -31,6 +36,23 @@ from ._eigsh import spectrum as spectrum
 from ._eigvjp import attach_vjp as attach_vjp
 from ._errors import MeshError as MeshError
 from ._errors import MeshWarning as MeshWarning
+from ._fmaps import FmapData as FmapData
+from ._fmaps import descriptor_operators as descriptor_operators
+from ._fmaps import descriptor_preservation as descriptor_preservation
+from ._fmaps import effective_weights as effective_weights
+from ._fmaps import fit_fmap as fit_fmap
+from ._fmaps import fit_fmap_closed_form as fit_fmap_closed_form
+from ._fmaps import fit_fmap_jaxopt as fit_fmap_jaxopt
+from ._fmaps import fmap_energy as fmap_energy
+from ._fmaps import l21_norm as l21_norm
+from ._fmaps import laplacian_commutativity as laplacian_commutativity
+from ._fmaps import laplacian_mask as laplacian_mask
+from ._fmaps import operator_commutativity as operator_commutativity
+from ._fmaps import orientation_operators as orientation_operators
+from ._fmaps import orthonormality as orthonormality
+from ._geodesics import cumulative_error_curve as cumulative_error_curve
+from ._geodesics import geodesic_distances as geodesic_distances
+from ._geodesics import geodesic_error as geodesic_error
 from ._geometry import cotangents_from_squared_lengths as cotangents_from_squared_lengths
 from ._geometry import face_areas as face_areas
 from ._geometry import face_areas_from_squared_lengths as face_areas_from_squared_lengths
@@ -41,6 +63,8 @@ from ._io import from_trimesh as from_trimesh
 from ._io import load_mesh as load_mesh
 from ._io import save_mesh as save_mesh
 from ._io import to_trimesh as to_trimesh
+from ._match import MatchResult as MatchResult
+from ._match import match as match
 from ._mesh import Mesh as Mesh
 from ._operators import cotangent_weights as cotangent_weights
 from ._operators import edge_pattern as edge_pattern
@@ -52,6 +76,8 @@ from ._operators import mass_matrix as mass_matrix
 from ._operators import stiffness_from_squared_lengths as stiffness_from_squared_lengths
 from ._operators import stiffness_matrix as stiffness_matrix
 from ._operators import vertex_divergence as vertex_divergence
+from ._refine import icp_refine as icp_refine
+from ._refine import zoomout as zoomout
 from ._sparse import SparsityPattern as SparsityPattern
 from ._sparse import SymmetricSparse as SymmetricSparse
 from ._topology import Topology as Topology

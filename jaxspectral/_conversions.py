@@ -1,0 +1,93 @@
+"""Conversions between functional maps and point-to-point maps.
+
+Conventions: ``fmap_12`` (k2, k1) maps coefficients on mesh 1 to mesh 2; ``p2p_21`` (n2,) int gives, for every
+vertex of mesh 2, its vertex on mesh 1 (pyFM's convention). Nearest neighbours are found by blocked brute
+force in JAX (``||a||^2 - 2 a.b + ||b||^2`` with a matrix product per block), which runs on any device and,
+for the spectral dimensions used here (k >= 20), beats a KD-tree on the CPU as well.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from ._sparse import SymmetricSparse
+
+__all__ = ["nearest_neighbors", "fmap_to_p2p", "p2p_to_fmap", "soft_p2p"]
+
+
+@partial(jax.jit, static_argnames=("block",))
+def nearest_neighbors(
+    points: Float[Array, "n1 d"], queries: Float[Array, "n2 d"], block: int = 2048
+) -> Int[Array, " n2"]:
+    """Index in ``points`` of the nearest neighbour of every row of ``queries`` (Euclidean), shape (n2,).
+
+    Queries are processed in blocks of ``block`` rows (padded to a multiple of it) with ``lax.map``, so memory
+    is O(block * n1).
+    """
+    n2 = queries.shape[0]
+    pad = (-n2) % block
+    d = queries.shape[1]
+    q = jnp.concatenate([queries, jnp.zeros((pad, d), queries.dtype)]).reshape(-1, block, d)
+    p_sq = jnp.sum(points**2, axis=1)
+
+    def one(qb):
+        return jnp.argmin(p_sq[None, :] - 2.0 * qb @ points.T, axis=1)  # ||q||^2 is constant per row
+
+    return jax.lax.map(one, q).reshape(-1)[:n2].astype(jnp.int32)
+
+
+def fmap_to_p2p(
+    fmap_12: Float[Array, "k2 k1"],
+    evecs1: Float[Array, "n1 K1"],
+    evecs2: Float[Array, "n2 K2"],
+    adjoint: bool = False,
+) -> Int[Array, " n2"]:
+    """Point-to-point map ``p2p_21`` from a functional map by nearest neighbours in the spectral embedding.
+
+    Vertex ``y`` of mesh 2 goes to the vertex ``x`` of mesh 1 minimising ``||Phi2[y] - C Phi1[x]||`` (default:
+    rows ``Phi1 C^T`` against ``Phi2``), or with ``adjoint=True`` ``||Phi2[y] C - Phi1[x]||`` (the adjoint
+    transports the diracs of mesh 2 instead). Only the first ``k1``, ``k2`` columns of the bases are used.
+    """
+    k2, k1 = fmap_12.shape
+    if evecs1.shape[1] < k1 or evecs2.shape[1] < k2:
+        raise ValueError(f"fmap of shape {fmap_12.shape} needs at least ({k1}, {k2}) basis vectors; got "
+                         f"{evecs1.shape[1]} and {evecs2.shape[1]}")
+    if adjoint:
+        return nearest_neighbors(evecs1[:, :k1], evecs2[:, :k2] @ fmap_12)
+    return nearest_neighbors(evecs1[:, :k1] @ fmap_12.T, evecs2[:, :k2])
+
+
+def p2p_to_fmap(
+    p2p_21: Int[Array, " n2"],
+    evecs1: Float[Array, "n1 k1"],
+    evecs2: Float[Array, "n2 k2"],
+    mass2: SymmetricSparse | None = None,
+) -> Float[Array, "k2 k1"]:
+    """Functional map of a point-to-point map: the pulled-back basis ``Phi1[p2p_21]`` expressed in ``Phi2``.
+
+    With ``mass2`` the projection ``Phi2^T M2 Phi1[p2p_21]`` (exact for M2-orthonormal ``Phi2``); without it a
+    least-squares fit ``argmin ||Phi2 C - Phi1[p2p_21]||`` (for subsampled or non-orthonormal bases).
+    """
+    pulled = evecs1[p2p_21]
+    if mass2 is not None:
+        return evecs2.T @ (mass2 @ pulled)
+    return jnp.linalg.lstsq(evecs2, pulled)[0]
+
+
+@jax.jit
+def soft_p2p(
+    fmap_12: Float[Array, "k2 k1"], evecs1: Float[Array, "n1 K1"], evecs2: Float[Array, "n2 K2"], temperature=1e-2
+) -> Float[Array, "n2 n1"]:
+    """Differentiable soft correspondence: row ``y`` is ``softmax_x(-||Phi2[y] - C Phi1[x]||^2 / temperature)``.
+
+    Dense (n2, n1): for small meshes or subsampled vertices. ``soft_p2p @ f1`` transfers a function to mesh 2.
+    """
+    k2, k1 = fmap_12.shape
+    emb1 = evecs1[:, :k1] @ fmap_12.T
+    emb2 = evecs2[:, :k2]
+    d2 = jnp.sum(emb2**2, 1)[:, None] - 2 * emb2 @ emb1.T + jnp.sum(emb1**2, 1)[None, :]
+    return jax.nn.softmax(-d2 / temperature, axis=1)

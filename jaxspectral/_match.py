@@ -1,0 +1,151 @@
+"""The functional-map pipeline in one call: spectra, descriptors, energy fit, refinement."""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Literal, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from ._conversions import fmap_to_p2p
+from ._descriptors import hks, hks_landmarks, hks_times, normalize_descriptors, wks, wks_energies, wks_landmarks
+from ._eigsh import spectrum
+from ._fmaps import FmapData, descriptor_operators, effective_weights, fit_fmap, laplacian_mask
+from ._mesh import Mesh
+from ._operators import laplacian
+from ._refine import icp_refine, zoomout
+
+__all__ = ["MatchResult", "match"]
+
+
+class MatchResult(NamedTuple):
+    """Result of :func:`match`. ``fmap_12`` (k2, k1) maps coefficients on mesh 1 to mesh 2; ``p2p_21`` (n2,)
+    gives the mesh-1 vertex of every mesh-2 vertex. ``fmap_fit`` / ``p2p_fit`` are the unrefined ones."""
+
+    fmap_12: Array
+    p2p_21: Array
+    fmap_fit: Array
+    p2p_fit: Array
+    evals1: Array
+    evecs1: Array
+    evals2: Array
+    evecs2: Array
+    descr1: Array
+    descr2: Array
+    weights: dict
+    timings: dict
+
+
+def _check_landmarks(landmarks, n1: int, n2: int) -> np.ndarray | None:
+    if landmarks is None:
+        return None
+    lm = np.asarray(landmarks, dtype=np.int64)
+    if lm.ndim == 1:
+        lm = np.stack([lm, lm], axis=1)
+    if lm.ndim != 2 or lm.shape[1] != 2:
+        raise ValueError(f"landmarks must be (p, 2) pairs (mesh1 index, mesh2 index); got shape {lm.shape}")
+    for col, n, name in ((0, n1, "mesh1"), (1, n2, "mesh2")):
+        bad = np.flatnonzero((lm[:, col] < 0) | (lm[:, col] >= n))
+        if bad.size:
+            raise ValueError(f"landmark {bad[0]} has index {lm[bad[0], col]} out of range for {name} ({n} vertices)")
+    return lm
+
+
+def _descriptors(kind, evals, evecs, mass, lm, n_descr, step):
+    if kind == "wks":
+        e, s = wks_energies(evals, n_descr)
+        d = [wks(evals, evecs, e, s, scaled=True)]
+        if lm is not None:
+            d.append(wks_landmarks(evals, evecs, jnp.asarray(lm), e, s, scaled=True))
+    elif kind == "hks":
+        t = hks_times(evals, n_descr)
+        d = [hks(evals, evecs, t, scaled=True)]
+        if lm is not None:
+            d.append(hks_landmarks(evals, evecs, jnp.asarray(lm), t, scaled=True))
+    else:
+        raise ValueError(f"unknown descriptor {kind!r}; expected 'wks' or 'hks'")
+    return normalize_descriptors(jnp.concatenate(d, axis=1)[:, ::step], mass)
+
+
+def match(
+    mesh1: Mesh,
+    mesh2: Mesh,
+    landmarks: Any = None,
+    descriptor: Literal["wks", "hks"] = "wks",
+    k: int = 35,
+    refine: Literal["zoomout", "icp", None] = "zoomout",
+    k_final: int = 50,
+    n_descr: int = 100,
+    k_descr: int = 100,
+    subsample_step: int = 5,
+    weights: tuple[float, float, float] = (1.0, 1e-2, 1e-1),
+    area_normalize: bool = True,
+    verbose: bool = False,
+) -> MatchResult:
+    """Match two shapes with functional maps: ``fmap_12`` and ``p2p_21`` (mesh 2 -> mesh 1 vertices).
+
+    Pipeline: scale both meshes to unit area (``area_normalize``; maps do not depend on scale, but the energy
+    balance does); ``max(k_final, k_descr)`` eigenpairs of each (lumped mass); WKS (or HKS) with ``n_descr``
+    samples from the first ``k_descr`` pairs, plus the same per landmark, every ``subsample_step``-th column,
+    unit M-norm; a (k, k) map minimising ``w_descr ||C A - B||^2 + w_lap (resolvent Laplacian commutativity) +
+    w_comm (descriptor commutativity)`` with scale-free weights (:func:`jaxspectral.effective_weights`) by
+    L-BFGS (optimistix); then ZoomOut to ``k_final`` (or ICP at size k).
+
+    Parameters
+    ----------
+    landmarks : (p, 2) int, optional
+        Pairs ``(vertex on mesh1, vertex on mesh2)``; a (p,) array means the same indices on both.
+    weights : (w_descr, w_lap, w_comm)
+        Relative weights (only ratios matter).
+
+    Returns
+    -------
+    MatchResult
+    """
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    lm = _check_landmarks(landmarks, mesh1.n_vertices, mesh2.n_vertices)
+    k_spec = max(k_final if refine == "zoomout" else k, k_descr, k)
+    for mesh, name in ((mesh1, "mesh1"), (mesh2, "mesh2")):
+        if k_spec >= mesh.n_vertices:
+            raise ValueError(f"k = {k_spec} eigenpairs requested but {name} has only {mesh.n_vertices} vertices")
+    if area_normalize:
+        mesh1 = mesh1.replace(vertices=mesh1.vertices / jnp.sqrt(mesh1.total_area))
+        mesh2 = mesh2.replace(vertices=mesh2.vertices / jnp.sqrt(mesh2.total_area))
+    M1 = laplacian(mesh1)[1]
+    M2 = laplacian(mesh2)[1]
+    ev1, U1 = spectrum(mesh1, k_spec)
+    ev2, U2 = spectrum(mesh2, k_spec)
+    timings["spectra"] = time.perf_counter() - t0
+    d1 = _descriptors(descriptor, ev1[:k_descr], U1[:, :k_descr], M1, None if lm is None else lm[:, 0], n_descr,
+                      subsample_step)
+    d2 = _descriptors(descriptor, ev2[:k_descr], U2[:, :k_descr], M2, None if lm is None else lm[:, 1], n_descr,
+                      subsample_step)
+    A = U1[:, :k].T @ (M1 @ d1)
+    B = U2[:, :k].T @ (M2 @ d2)
+    data = FmapData(A, B, laplacian_mask(ev1[:k], ev2[:k], "resolvent"),
+                    descriptor_operators(d1, U1[:, :k], M1), descriptor_operators(d2, U2[:, :k], M2))
+    w = effective_weights(data, *weights)
+    timings["descriptors"] = time.perf_counter() - t0 - timings["spectra"]
+    sign = jnp.sign(U1[0, 0] * U2[0, 0])
+    a1, a2 = jnp.sum(M1.diag), jnp.sum(M2.diag)
+    C0 = jnp.zeros((k, k), A.dtype).at[0, 0].set(sign * jnp.sqrt(a2 / a1))
+    C = fit_fmap(data, w, C0=C0)
+    p2p_fit = fmap_to_p2p(C, U1, U2)
+    timings["fit"] = time.perf_counter() - t0 - timings["spectra"] - timings["descriptors"]
+    if refine == "zoomout":
+        Cr, p2p = zoomout(C, U1, U2, M2, k_end=k_final)
+    elif refine == "icp":
+        Cr, p2p = icp_refine(C, U1, U2, M2)
+    elif refine is None:
+        Cr, p2p = C, p2p_fit
+    else:
+        raise ValueError(f"unknown refine {refine!r}; expected 'zoomout', 'icp' or None")
+    p2p.block_until_ready()
+    timings["refine"] = time.perf_counter() - t0 - sum(timings.values())
+    timings["total"] = time.perf_counter() - t0
+    if verbose:
+        print(" ".join(f"{key} {val:.2f} s" for key, val in timings.items()))
+    return MatchResult(Cr, p2p, C, p2p_fit, ev1, U1, ev2, U2, d1, d2, w, timings)

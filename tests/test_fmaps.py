@@ -1,0 +1,216 @@
+"""Functional maps: energies, solvers (closed form, optimistix, jaxopt), conversions, refinement, geodesics,
+evaluation and the match pipeline."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxspectral as js
+
+
+def _random_data(k1=8, k2=7, p=12, seed=0):
+    rng = np.random.default_rng(seed)
+    A = jnp.asarray(rng.standard_normal((k1, p)))
+    C_true = jnp.asarray(np.linalg.qr(rng.standard_normal((k2, k1)).T)[0].T)
+    B = C_true @ A + 0.01 * jnp.asarray(rng.standard_normal((k2, p)))
+    ev1 = jnp.asarray(np.sort(rng.uniform(0, 10, k1)))
+    ev2 = jnp.asarray(np.sort(rng.uniform(0, 10, k2)))
+    ops1 = jnp.asarray(rng.standard_normal((3, k1, k1)))
+    ops2 = jnp.asarray(rng.standard_normal((3, k2, k2)))
+    return js.FmapData(A, B, js.laplacian_mask(ev1, ev2, "standard"), ops1, ops2)
+
+
+# -- energies and solvers -------------------------------------------------------------------------------------------
+
+
+def test_energy_terms():
+    data = _random_data()
+    C = jnp.asarray(np.random.default_rng(1).standard_normal((7, 8)))
+    ev1 = jnp.arange(8.0)
+    ev2 = jnp.arange(7.0) * 1.1
+    mask = js.laplacian_mask(ev1, ev2, "standard")
+    np.testing.assert_allclose(js.laplacian_commutativity(C, mask), jnp.sum((C @ jnp.diag(ev1) - jnp.diag(ev2) @ C) ** 2))
+    np.testing.assert_allclose(js.l21_norm(C), jnp.sum(jnp.linalg.norm(C, axis=0)))
+    Q = jnp.asarray(np.linalg.qr(np.random.default_rng(2).standard_normal((8, 8)))[0])
+    assert float(js.orthonormality(Q)) < 1e-20
+    res = js.laplacian_mask(ev1, ev2, "resolvent")
+    assert res.shape == (7, 8) and float(res.max()) <= 4.0
+    assert float(js.fmap_energy(C, data, 1.0, 0.1, 0.1, 0.1, 0.1)) > 0
+
+
+@pytest.mark.parametrize("solver", ["lbfgs", "bfgs", "gauss_newton", "levenberg_marquardt", "jaxopt"])
+def test_closed_form_equals_iterative(solver):
+    data = _random_data()
+    C_cf = js.fit_fmap_closed_form(data, 1.0, 0.05)
+    w = {"w_descr": 1.0, "w_lap": 0.05}
+    C_it = js.fit_fmap_jaxopt(data, w) if solver == "jaxopt" else js.fit_fmap(data, w, solver=solver)
+    np.testing.assert_allclose(C_it, C_cf, atol=1e-6)
+
+
+def test_commutativity_and_orthonormality_terms_solve():
+    data = _random_data()
+    w = {"w_descr": 1.0, "w_lap": 0.01, "w_comm": 0.01, "w_orth": 0.1}
+    C1 = js.fit_fmap(data, w, solver="lbfgs")
+    C2 = js.fit_fmap(data, w, solver="levenberg_marquardt")
+    np.testing.assert_allclose(C1, C2, atol=1e-5)
+    g = jax.grad(lambda C: js.fmap_energy(C, data, **w))(C1)
+    assert float(jnp.abs(g).max()) < 1e-5
+
+
+def test_l21_gives_column_sparsity():
+    # descriptors informative only about the first 3 basis functions of mesh 1: the others should vanish
+    rng = np.random.default_rng(0)
+    A = jnp.asarray(np.vstack([rng.standard_normal((3, 20)), 0.02 * rng.standard_normal((5, 20))]))
+    B = jnp.asarray(rng.standard_normal((6, 3))) @ A[:3]
+    data = js.FmapData(A, B)
+    dense = js.fit_fmap_jaxopt(data)
+    sparse = js.fit_fmap_jaxopt(data, w_l21=0.5)
+    norms = np.linalg.norm(np.asarray(sparse), axis=0)
+    assert (norms[3:] < 1e-8).all() and (norms[:3] > 0.1).all()
+    assert (np.linalg.norm(np.asarray(dense), axis=0)[3:] > 1e-3).any()
+
+
+def test_gradient_through_solvers():
+    data = _random_data()
+
+    def loss(A, solver):
+        d = data._replace(A=A)
+        if solver == "closed_form":
+            C = js.fit_fmap_closed_form(d, 1.0, 0.05)
+        elif solver == "jaxopt":
+            C = js.fit_fmap_jaxopt(d, {"w_descr": 1.0, "w_lap": 0.05}, tol=1e-12)
+        else:
+            C = js.fit_fmap(d, {"w_descr": 1.0, "w_lap": 0.05}, rtol=1e-12, atol=1e-14)
+        return jnp.sum(C**3)
+
+    dA = jnp.asarray(np.random.default_rng(5).standard_normal(data.A.shape))
+    h = 1e-5
+    fd = (loss(data.A + h * dA, "closed_form") - loss(data.A - h * dA, "closed_form")) / (2 * h)
+    for solver in ("closed_form", "optimistix", "jaxopt"):
+        g = jax.grad(loss)(data.A, solver)
+        np.testing.assert_allclose(jnp.vdot(g, dA), fd, rtol=1e-5)
+
+
+# -- conversions and refinement ---------------------------------------------------------------------------------------
+
+
+def test_nearest_neighbors_and_conversions():
+    rng = np.random.default_rng(0)
+    pts = jnp.asarray(rng.standard_normal((500, 6)))
+    q = jnp.asarray(rng.standard_normal((333, 6)))
+    ref = np.argmin(((np.asarray(q)[:, None] - np.asarray(pts)[None]) ** 2).sum(-1), axis=1)
+    np.testing.assert_array_equal(js.nearest_neighbors(pts, q, block=64), ref)
+    mesh = js.shapes.ellipsoid(3)
+    C, M = js.laplacian(mesh)
+    w, U = js.eigsh(C, M, 30)
+    ident = jnp.arange(mesh.n_vertices)
+    fm = js.p2p_to_fmap(ident, U, U, M)
+    np.testing.assert_allclose(fm, jnp.eye(30), atol=1e-9)
+    np.testing.assert_allclose(js.p2p_to_fmap(ident, U, U), jnp.eye(30), atol=1e-9)
+    assert float(jnp.mean(js.fmap_to_p2p(fm, U, U) == ident)) > 0.95
+    assert float(jnp.mean(js.fmap_to_p2p(fm, U, U, adjoint=True) == ident)) > 0.95
+    soft = js.soft_p2p(fm[:10, :10], U, U, temperature=1e-3)
+    np.testing.assert_allclose(jnp.sum(soft, axis=1), 1.0, rtol=1e-10)
+    with pytest.raises(ValueError, match="basis vectors"):
+        js.fmap_to_p2p(jnp.eye(40), U, U)
+
+
+def _bumpy(sub: int, seed: int = 0, bend: float = 0.0):
+    """An asymmetric bumpy sphere: the same surface under two triangulations gives a known correspondence."""
+    rng = np.random.default_rng(seed)
+    coef = rng.standard_normal((4, 3))
+
+    def shape(p):
+        r = 1.0 + 0.25 * np.tanh(p @ coef[0]) * np.sin(2 * p @ coef[1]) + 0.15 * np.cos(3 * p @ coef[2])
+        q = p * r[:, None]
+        q[:, 2] += bend * q[:, 0] ** 2
+        return q
+
+    return shape
+
+
+def _pair():
+    shape = _bumpy(0)
+    s1 = js.shapes.icosphere(3)
+    u = np.asarray(js.shapes.icosphere(4).vertices)
+    # a different triangulation of the same sphere: rotate the finer icosphere, then keep the same map to shape
+    rot = np.linalg.qr(np.random.default_rng(3).standard_normal((3, 3)))[0]
+    u = u @ rot.T
+    m1 = js.Mesh(shape(np.asarray(s1.vertices)), s1.faces)
+    m2 = js.Mesh(shape(u), js.shapes.icosphere(4).faces)
+    gt_21 = np.argmax(u @ np.asarray(s1.vertices).T, axis=1)  # closest point on the unit sphere
+    return m1, m2, gt_21
+
+
+def test_match_synthetic_pair_with_known_correspondence():
+    m1, m2, gt = _pair()
+    lm = np.array([[int(gt[i]), i] for i in (0, 500, 1500, 2400)])
+    res = js.match(m1, m2, landmarks=lm, k=20, k_final=40, k_descr=60, n_descr=50)
+    err_fit = js.geodesic_error(m1, res.p2p_fit, gt)
+    err = js.geodesic_error(m1, res.p2p_21, gt)
+    assert err < 0.05 and err <= err_fit
+    assert res.fmap_12.shape == (40, 40) and res.p2p_21.shape == (m2.n_vertices,)
+    C_icp, p_icp = js.icp_refine(res.fmap_fit, res.evecs1, res.evecs2, js.laplacian(m2)[1])
+    assert js.geodesic_error(m1, p_icp, gt) < err_fit * 1.5
+
+
+def test_match_bad_inputs():
+    m1, m2, _ = _pair()
+    with pytest.raises(ValueError, match="landmark 0 has index 99999 out of range for mesh1"):
+        js.match(m1, m2, landmarks=[[99999, 0]])
+    with pytest.raises(ValueError, match="only 642 vertices"):
+        js.match(m1, m2, k_descr=700)
+    with pytest.raises(ValueError, match=r"\(p, 2\)"):
+        js.match(m1, m2, landmarks=np.zeros((2, 3), int))
+
+
+# -- geodesics and evaluation ----------------------------------------------------------------------------------------------
+
+
+def test_heat_geodesics_on_sphere():
+    mesh = js.shapes.icosphere(4)
+    v = np.asarray(mesh.vertices)
+    src = [0, 1234]
+    exact = np.arccos(np.clip(v[src] @ v.T, -1, 1))
+    heat = js.geodesic_distances(mesh, src)
+    dij = js.geodesic_distances(mesh, src, method="dijkstra")
+    assert np.abs(heat - exact).mean() < 0.012
+    assert (dij >= exact - 1e-9).all() and np.abs(dij - exact).mean() < 0.15
+    np.testing.assert_allclose(heat[:, src].diagonal(), 0.0)
+
+
+def test_geodesics_agree_with_pyfm(cat):
+    trimesh_mod = pytest.importorskip("pyFM.mesh")
+    src = np.arange(0, 7000, 1000)
+    ref = np.stack([trimesh_mod.TriMesh(np.asarray(cat.vertices), cat.faces).geodesic_from(int(i)) for i in src])
+    ours = js.geodesic_distances(cat, src)
+    assert np.abs(ours - ref).mean() / ref.mean() < 0.04
+
+
+def test_geodesic_error_and_curve():
+    mesh = js.shapes.icosphere(3)
+    gt = np.arange(mesh.n_vertices)
+    assert js.geodesic_error(mesh, gt, gt) == 0.0
+    shifted = np.roll(gt, 1)
+    e, per = js.geodesic_error(mesh, shifted, gt, return_per_vertex=True)
+    assert e > 0 and per.shape == (mesh.n_vertices,)
+    t, frac = js.cumulative_error_curve(per)
+    assert frac[0] < 1 and frac[-1] == 1.0 and np.all(np.diff(frac) >= 0)
+    with pytest.raises(ValueError, match="outside"):
+        js.geodesic_error(mesh, gt + 1, gt)
+
+
+def test_cat_lion_reference_setting(cat, lion, shared_data):
+    """The setting of pyFM's reference numbers (../shared/README.md): WKS, 5 landmarks, k = 35, ZoomOut 35 -> 50."""
+    root = shared_data / "pyfm"
+    lm = np.loadtxt(root / "landmarks.txt", dtype=int)[:5]
+    gt = np.loadtxt(root / "lion2cat", dtype=int)
+    res = js.match(cat, lion, landmarks=lm)
+    uniq, inv = np.unique(gt, return_inverse=True)
+    D = js.geodesic_distances(cat, uniq)
+    err = lambda p: 1000 * float(np.mean(D[inv, np.asarray(p)]) / np.sqrt(float(cat.total_area)))  # noqa: E731
+    assert err(res.p2p_fit) <= 50.0  # pyFM: 49.0 (area-normalised), 51.4 (raw)
+    assert err(res.p2p_21) <= 21.8  # pyFM: 21.8 (area-normalised), 35.3 (raw)
