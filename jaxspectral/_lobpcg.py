@@ -41,9 +41,9 @@ References
 
 from __future__ import annotations
 
-from collections.abc import Callable
 import functools
 import types
+from collections.abc import Callable
 from functools import lru_cache, partial
 
 import equinox as eqx
@@ -52,10 +52,10 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
-from ._precond import JacobiPreconditioner, _ell_arrays, default_shift
+from ._precond import JacobiPreconditioner, _ell_apply, _ell_arrays, default_shift
 from ._sparse import SparsityPattern, SymmetricSparse
 
-__all__ = ["LobpcgResult", "lobpcg", "initial_block", "default_tol", "guard_size"]
+__all__ = ["LobpcgResult", "lobpcg", "initial_block", "default_tol", "default_lobpcg_shift", "guard_size"]
 
 
 class LobpcgResult(eqx.Module):
@@ -86,14 +86,28 @@ class LobpcgResult(eqx.Module):
 
 
 def default_tol(dtype) -> float:
-    """Default ``tol`` on ``rho``: ``1e-9`` for float64, ``1e-3`` for float32.
+    """Default ``tol`` on ``rho``: ``1e-9`` for float64, ``1e-2`` for float32.
 
-    In float64, ``1e-9`` gives eigenvalues within ~1e-12 relative of SciPy shift-invert on the cat (k = 100);
-    the residual floor there is ~1e-12. In float32 the attainable ``rho`` of the lowest modes is ~1e-4 to 1e-3
-    (round-off of ``C x`` relative to ``lambda M x``), so ``1e-3`` is the default; eigenvalues are then accurate to
-    ~1e-5 relative.
+    Measured on the cat (k = 100, exact preconditioner). float64: ``1e-9`` gives eigenvalues within 1e-13
+    relative of SciPy shift-invert (``rho`` reaches ~1e-11 to 1e-12 if iterated further). float32: the residual of
+    a vector stored in float32 has a floor ``~ eps32 * lambda_max(M^{-1} C) / (lambda_i + shift)`` (``lambda_max``
+    ~1e6 on the cat), measured 3e-3 to 7e-3 for the non-zero modes and ~0.1 x (Weyl lambda_1 / shift) for the zero
+    modes; hence ``1e-2`` together with the larger float32 default shift (:func:`default_lobpcg_shift`).
+    Eigenvalues are then within ~1e-4 relative (measured 5e-5 on the cat).
     """
-    return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-3
+    return 1e-9 if jnp.dtype(dtype) == jnp.float64 else 1e-2
+
+
+def default_lobpcg_shift(mass: SymmetricSparse, dtype) -> Array:
+    """Default ``shift``: ``0.01 * 4 pi / area`` (1% of Weyl's ``lambda_1`` estimate) in float64; ``4 pi / area``
+    in float32, where the zero modes could not otherwise meet the float32 ``tol`` (see :func:`default_tol`).
+
+    The shift does not change the iterates (Rayleigh-Ritz is shift invariant and preconditioners carry their own
+    ``sigma``); it sets the scale of ``rho`` for the smallest eigenvalues, so the float32 choice only relaxes the
+    test of the zero modes to ``||C x|| < tol * (4 pi / area) ||M x||``.
+    """
+    s = default_shift(mass)
+    return s if jnp.dtype(dtype) == jnp.float64 else 100 * s
 
 
 def guard_size(k: int) -> int:
@@ -142,10 +156,7 @@ def _matmul(a: SymmetricSparse, x: Float[Array, "n b"], difference: bool) -> Flo
         return a.diag[:, None] * x
     nbr, slot, rr, rc, re = _sym_ell(a.pattern)
     off = jnp.concatenate([a.offdiag, jnp.zeros((1,), a.offdiag.dtype)])[slot]  # (n, D)
-    acc = jnp.zeros_like(x)
-    for d in range(nbr.shape[1]):
-        xd = x[nbr[:, d]]
-        acc = acc + off[:, d, None] * ((xd - x) if difference else xd)
+    acc = _ell_apply(nbr, off, x, difference)
     diag = a.diag
     if rr.size:
         vr = a.offdiag[re]
@@ -196,7 +207,7 @@ def _orthonormalize(w: Array, mw: Array, eps: float) -> tuple[Array, Array, Arra
     gs = jnp.where(valid[:, None] & valid[None, :], dinv[:, None] * g * dinv[None, :], 0.0)
     eye = jnp.eye(g.shape[0], dtype=g.dtype)
     # Dropped columns get a unit diagonal: Cholesky keeps them exactly decoupled (zero in, zero out).
-    lower = jnp.linalg.cholesky(gs + jnp.where(valid, 0.0, 1.0) * eye)
+    lower = jnp.linalg.cholesky(gs + jnp.diag(jnp.where(valid, 0.0, 1.0)))
 
     def chol_branch(_):
         coeff = jax.scipy.linalg.solve_triangular(lower, eye, lower=True).T  # L^{-T}
@@ -277,15 +288,7 @@ def _lobpcg_kernel(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Array,
         largest diagonal entry of the X block), so they are never among the first ``b``."""
         g = jnp.where(valid[:, None] & valid[None, :], _sym(g), 0.0)
         big = jnp.maximum(2 * jnp.max(jnp.diag(g)), jnp.finfo(dtype).tiny * 1e10)
-        g = g + jnp.diag(jnp.where(valid, 0.0, big))
-        m = g.shape[0]
-        eye = jnp.eye(m, dtype=dtype)
-        lower = jnp.linalg.cholesky(g + shift * eye)
-        linv = jax.scipy.linalg.solve_triangular(lower, eye, lower=True)
-        nu, z = jnp.linalg.eigh(_sym(linv.T @ linv))
-        z = z[:, ::-1]
-        theta = jnp.sum(z * (g @ z), axis=0)
-        return theta, z
+        return jnp.linalg.eigh(g + jnp.diag(jnp.where(valid, 0.0, big)))
 
     # Initial Rayleigh-Ritz on span(x0).
     x, mx = _normalize(x0, mmul(x0))
@@ -388,7 +391,8 @@ def lobpcg(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Float[Array, "
         ``(C + shift M)^{-1}``: :class:`~jaxspectral._precond.FactorizedPreconditioner` (CPU),
         :class:`~jaxspectral._precond.AMGPreconditioner` (accelerators). Default: Jacobi (slow; for tests).
     shift : float or Array, optional
-        ``A = C + shift M`` must be positive definite; default ``0.01 * 4 pi / area``, ``area = sum(M)``.
+        ``A = C + shift M`` must be positive definite; default ``0.01 * 4 pi / area`` with ``area = sum(M)``
+        (float64; ``4 pi / area`` in float32, see :func:`default_lobpcg_shift`).
     tol : float, optional
         Threshold on ``rho`` (module docstring); default :func:`default_tol` of the dtype.
     maxiter : int
@@ -398,7 +402,8 @@ def lobpcg(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Float[Array, "
     -------
     LobpcgResult
         ``eigenvalues (k,)`` ascending (unshifted), ``eigenvectors (n, k)`` M-orthonormal, ``iterations``,
-        ``residuals (k,)``, ``converged (k,)``, ``block (n, b)`` (warm start). Non-convergence is reported in ``converged``, never raised.
+        ``residuals (k,)``, ``converged (k,)``, ``block (n, b)`` (warm start). Non-convergence is reported in
+        ``converged``, never raised.
 
     Notes
     -----
@@ -426,11 +431,11 @@ def lobpcg(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Float[Array, "
         raise ValueError(f"block size b = {b} is too large for n = {n} (need 3 b <= n); use a dense eigh")
     dtype = x0.dtype
     stiffness, mass = stiffness.astype(dtype), mass.astype(dtype)
-    shift = default_shift(mass) if shift is None else jnp.asarray(shift, dtype)
+    shift = default_lobpcg_shift(mass, dtype) if shift is None else shift
     shift = jnp.asarray(shift, dtype)
     tol = default_tol(dtype) if tol is None else tol
     if preconditioner is None:
-        preconditioner = JacobiPreconditioner.build(stiffness, mass, shift)
+        preconditioner = JacobiPreconditioner.build(stiffness, mass)
     elif isinstance(preconditioner, types.FunctionType | functools.partial):
         preconditioner = jax.tree_util.Partial(preconditioner)  # plain functions become static pytree nodes
     return _lobpcg_kernel(stiffness, mass, x0, preconditioner, shift, jnp.asarray(tol, dtype),

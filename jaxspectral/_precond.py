@@ -101,6 +101,32 @@ def _ell_arrays(rows: np.ndarray, cols: np.ndarray, n_rows: int, width_cap: int 
     return nbr.astype(np.int32), slot_entry, rest
 
 
+_ELL_GROUP = 8
+
+
+def _ell_apply(nbr: Array, val: Array, x: Array, difference: bool = False) -> Array:
+    """``sum_d val[:, d] * x[nbr[:, d]]`` (or ``* (x[nbr[:, d]] - x)`` with ``difference``), shape (n_rows, b).
+
+    The slots are visited in a ``fori_loop`` over groups of ``_ELL_GROUP`` unrolled gathers. A fully unrolled sum
+    is as fast alone (2-4 ms for cat, b = 120) but XLA then fuses chains of such products (a Chebyshev smoother)
+    into one kernel that recomputes each operand inside every gather: 10-30x slower (measured, jax 0.10 CPU). The
+    loop boundary keeps each product a separate kernel.
+    """
+    n_rows, width = nbr.shape
+    groups = -(-width // _ELL_GROUP)
+    pad = groups * _ELL_GROUP - width
+    nbr_g = jnp.pad(jnp.asarray(nbr), ((0, 0), (0, pad))).T.reshape(groups, _ELL_GROUP, n_rows)
+    val_g = jnp.pad(val, ((0, 0), (0, pad))).T.reshape(groups, _ELL_GROUP, n_rows)
+
+    def body(i, y):
+        for j in range(_ELL_GROUP):
+            xj = x[nbr_g[i, j]]
+            y = y + val_g[i, j][:, None] * ((xj - x) if difference else xj)
+        return y
+
+    return jax.lax.fori_loop(0, groups, body, jnp.zeros((n_rows,) + x.shape[1:], x.dtype))
+
+
 class EllMatrix(eqx.Module):
     """A general sparse matrix (n_rows, n_cols) in padded-row (ELL) storage plus a COO remainder.
 
@@ -145,9 +171,7 @@ class EllMatrix(eqx.Module):
         return (self.nbr.shape[0], self.n_cols)
 
     def __matmul__(self, x: Float[Array, "m b"]) -> Float[Array, "n b"]:
-        y = jnp.zeros((self.nbr.shape[0],) + x.shape[1:], x.dtype)
-        for d in range(self.nbr.shape[1]):
-            y = y + self.val[:, d, None] * x[self.nbr[:, d]]
+        y = _ell_apply(self.nbr, self.val, x)
         if self.rest_rows.shape[0]:
             y = y + jax.ops.segment_sum(
                 self.rest_val[:, None] * x[self.rest_cols], self.rest_rows, num_segments=y.shape[0],
@@ -277,7 +301,7 @@ class AMGPreconditioner(eqx.Module):
         ml = pyamg.smoothed_aggregation_solver(a, symmetry="hermitian", strength=strength, max_coarse=max_coarse,
                                                keep=False)
         levels = []
-        for lv, nxt in itertools.pairwise(ml.levels):
+        for lv in ml.levels[:-1]:
             al = lv.A.tocsr()
             dinv = 1.0 / al.diagonal()
             lmax = pyamg.util.linalg.approximate_spectral_radius(scipy.sparse.diags(dinv) @ al, maxiter=30)
