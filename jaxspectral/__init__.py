@@ -29,6 +29,8 @@ from ._descriptors import wks_energies as wks_energies
 from ._descriptors import wks_landmarks as wks_landmarks
 from ._eigsh import DENSE_MAX_N as DENSE_MAX_N
 from ._eigsh import EigshInfo as EigshInfo
+from ._eigsh import HostFactorPreconditioner as HostFactorPreconditioner
+from ._eigsh import default_preconditioner as default_preconditioner
 from ._eigsh import default_shift as default_shift
 from ._eigsh import eigsh as eigsh
 from ._eigsh import relative_residuals as relative_residuals
@@ -63,6 +65,8 @@ from ._io import from_trimesh as from_trimesh
 from ._io import load_mesh as load_mesh
 from ._io import save_mesh as save_mesh
 from ._io import to_trimesh as to_trimesh
+from ._lobpcg import LobpcgResult as LobpcgResult
+from ._lobpcg import lobpcg as lobpcg
 from ._match import MatchResult as MatchResult
 from ._match import match as match
 from ._mesh import Mesh as Mesh
@@ -76,6 +80,9 @@ from ._operators import mass_matrix as mass_matrix
 from ._operators import stiffness_from_squared_lengths as stiffness_from_squared_lengths
 from ._operators import stiffness_matrix as stiffness_matrix
 from ._operators import vertex_divergence as vertex_divergence
+from ._precond import AMGPreconditioner as AMGPreconditioner
+from ._precond import FactorizedPreconditioner as FactorizedPreconditioner
+from ._precond import JacobiPreconditioner as JacobiPreconditioner
 from ._refine import icp_refine as icp_refine
 from ._refine import zoomout as zoomout
 from ._sparse import SparsityPattern as SparsityPattern

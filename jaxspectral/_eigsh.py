@@ -21,7 +21,16 @@ from ._mesh import Mesh
 from ._operators import MassType, laplacian
 from ._sparse import SparsityPattern, SymmetricSparse
 
-__all__ = ["EigshInfo", "eigsh", "spectrum", "relative_residuals", "default_shift", "DENSE_MAX_N"]
+__all__ = [
+    "EigshInfo",
+    "HostFactorPreconditioner",
+    "default_preconditioner",
+    "eigsh",
+    "spectrum",
+    "relative_residuals",
+    "default_shift",
+    "DENSE_MAX_N",
+]
 
 Method = Literal["auto", "dense", "shift_invert", "lobpcg"]
 #: ``method="auto"`` uses the dense solver up to this many vertices.
@@ -176,6 +185,19 @@ def _apply_preconditioner(preconditioner, R: Array) -> Array:
     return preconditioner(R)
 
 
+class HostFactorPreconditioner(eqx.Module):
+    """``R -> (C + shift M)^{-1} R`` by a SciPy LU factorisation made inside the host callback and cached by a
+    digest of the matrix values: works under ``jit`` (no concrete values needed at build time), survives as long
+    as the values do, and refactors only when they change. CPU default of LOBPCG and of the exact VJP."""
+
+    C: SymmetricSparse
+    M: SymmetricSparse
+    shift: Array
+
+    def __call__(self, R: Array) -> Array:
+        return _host_shifted_solve((self.C, self.M, self.shift), R)
+
+
 # -- checks ----------------------------------------------------------------------------------------------------------
 
 
@@ -262,12 +284,13 @@ def eigsh(
     sigma : float
         Shift of the shift-invert method (the field's standard -0.01); any value below ``lambda_1`` works.
     tol : float, optional
-        Convergence tolerance on :func:`relative_residuals` (default 1e-9 float64, 1e-3 float32: the float32
-        round-off floor of the residual is about ``eps lambda_max / lambda_i``, ~3e-4 on a 7k-vertex scan).
+        Convergence tolerance on :func:`relative_residuals` (default 1e-9 float64, 1e-2 float32: the float32
+        round-off floor of the residual is about ``eps lambda_max(M^-1 C) / lambda_i``, 3e-3 to 7e-3 for LOBPCG on a
+        7k-vertex scan, where eigenvalues are then within ~1e-4 relative).
     maxiter, preconditioner, guard
         LOBPCG controls: iteration cap; a preconditioner approximating ``(C + s M)^{-1}`` (pytree callable on
         (n, b) blocks; default: host factorisation on CPU, AMG V-cycle on accelerators); guard vectors
-        (default ``max(4, k // 10)``).
+        (default ``max(10, k // 5)``).
     vjp : {"exact", "truncated"}
         Eigenvector cotangents with the out-of-subspace term solved (projected CG) or dropped.
     gap : float, optional
@@ -302,7 +325,7 @@ def eigsh(
     _check_args(C, M, k, method)
     n = C.shape[0]
     dtype = C.dtype
-    tol = (1e-9 if dtype == jnp.float64 else 1e-3) if tol is None else float(tol)
+    tol = (1e-9 if dtype == jnp.float64 else 1e-2) if tol is None else float(tol)
     chosen = _choose(method, n, x0)
     Cs, Ms = jax.lax.stop_gradient(C), jax.lax.stop_gradient(M)
     shift = default_shift(Ms, Cs)
@@ -315,11 +338,11 @@ def eigsh(
         evals, evecs = _shift_invert(Cs, Ms, k, sigma)
         vjp_prec, aux = _host_shifted_solve, (Cs, Ms, shift)
     else:
-        from ._lobpcg import lobpcg
+        from ._lobpcg import guard_size, lobpcg
 
         if preconditioner is None:
-            preconditioner = default_preconditioner(Cs, Ms)
-        b = k + (max(4, k // 10) if guard is None else int(guard))
+            preconditioner = default_preconditioner(Cs, Ms, shift)
+        b = k + (guard_size(k) if guard is None else int(guard))
         b = min(b, n)
         if x0 is None:
             x0 = jax.random.normal(jax.random.key(0), (n, b), dtype)
@@ -346,13 +369,16 @@ def eigsh(
     return evals, evecs
 
 
-def default_preconditioner(C: SymmetricSparse, M: SymmetricSparse):
-    """LOBPCG default: host factorisation of ``C + s M`` on CPU, algebraic multigrid V-cycle in JAX elsewhere."""
-    from . import _precond
-
+def default_preconditioner(C: SymmetricSparse, M: SymmetricSparse, shift=None):
+    """LOBPCG default: :class:`HostFactorPreconditioner` on the CPU backend; elsewhere an algebraic multigrid
+    V-cycle in JAX (:class:`jaxspectral.AMGPreconditioner`, hierarchy built on the host, so it needs concrete
+    matrices: outside ``jit``)."""
+    shift = default_shift(M, C) if shift is None else shift
     if jax.default_backend() == "cpu":
-        return _precond.FactorizedPreconditioner.build(C, M)
-    return _precond.AMGPreconditioner.build(C, M)
+        return HostFactorPreconditioner(C, M, jnp.asarray(shift))
+    from ._precond import AMGPreconditioner
+
+    return AMGPreconditioner.build(C, M)
 
 
 def spectrum(

@@ -11,7 +11,10 @@ Derivation (``../shared/notes/eigen-vjp.md``, checked against central difference
 2. in-subspace, ``F_ij = 1 / (lambda_i - lambda_j)`` (0 on the diagonal and for pairs closer than the gap),
    ``K_ij = F_ij <phi_bar_i, phi_j>``:
    ``Cbar += sum_ij K_ij phi_j phi_i^T``, ``Mbar -= sum_ij K_ij lambda_i phi_j phi_i^T``;
-3. normalisation: ``Mbar -= 1/2 sum_i <phi_bar_i, phi_i> phi_i phi_i^T``;
+3. normalisation: ``Mbar -= 1/2 sum_i <phi_bar_i, phi_i> phi_i phi_i^T``, extended to pairs ``(i, j)`` of one
+   cluster (``Mbar -= 1/2 sum_{i ~ j} <phi_bar_i, phi_j> phi_j phi_i^T``): within a repeated eigenvalue the
+   in-subspace coefficients are not fixed by the eigen-equation, and keeping the cluster M-orthonormal sets
+   their symmetric part to ``-1/2 phi_j^T dM phi_i`` (the antisymmetric part is a gauge);
 4. out-of-subspace (``vjp="exact"``): ``w_i`` in ``V = {w : Phi^T M w = 0}`` solves
    ``(C - lambda_i M) w_i = -(I - M Phi Phi^T) phi_bar_i``; ``Cbar += sum_i w_i phi_i^T``,
    ``Mbar -= sum_i lambda_i w_i phi_i^T``. On ``V`` the operator is positive definite while
@@ -20,10 +23,15 @@ Derivation (``../shared/notes/eigen-vjp.md``, checked against central difference
 Every outer-product sum is symmetrised and evaluated only on the pattern: entry ``(p, q)`` of ``U V^T`` is
 ``sum_c U[p, c] V[q, c]``, an O(nnz k) gather. For a diagonal (lumped) mass only the diagonal is formed.
 
-Gap rule: pairs with ``|lambda_i - lambda_j| <= gap * max_i |lambda_i|`` get ``F_ij = 0``. This is exact for
-losses invariant under rotations within an eigenspace (sums over whole clusters of eigenvalues, heat-kernel
-type sums ``sum_i f(lambda_i) phi_i phi_i^T``); for a loss that weighs the vectors of one cluster differently
-the derivative does not exist, and the rule returns the derivative of the cluster-symmetrised loss.
+Gap rule: pairs with ``|lambda_i - lambda_j| <= gap * max_i |lambda_i|`` form a cluster: ``F_ij = 0`` and the
+normalisation term covers the pair. This is exact for losses that depend on each whole cluster only through
+its eigenvalue sum and its spectral projector with a cluster-wide weight (``sum_c g_c sum_{i in c} phi_i^T W
+phi_i``, eigenvalue sums over whole clusters). A loss whose eigenvalue weights vary inside an exactly repeated
+eigenvalue (``sum_i f(lambda_i) phi_i^T W phi_i`` with non-constant ``f``, or the 1/i weights) also depends on
+how a perturbation splits the cluster; that term (``f'(lambda) sum_{ij} (phi_i^T W phi_j)(phi_j^T dA phi_i)``)
+cannot be recovered from the cotangents ``(lam_bar, phi_bar)`` and is omitted: the rule then returns the
+derivative with the cluster's splitting restricted to the current basis (for the 1/i weights the derivative
+does not exist at all). Away from exact repetition (gaps above the threshold) the rule is the exact one.
 """
 
 from __future__ import annotations
@@ -125,11 +133,12 @@ def _zero_cotangent(x: Any) -> Any:
     return np.zeros(x.shape, dtype=jax.dtypes.float0)
 
 
-def _gap_matrix(evals: Array, gap: float) -> Array:
+def _gap_matrix(evals: Array, gap: float) -> tuple[Array, Array]:
+    """``F_ij = 1 / (lambda_i - lambda_j)`` outside clusters (0 inside) and the cluster mask (diagonal included)."""
     d = evals[:, None] - evals[None, :]  # d_ij = lambda_i - lambda_j
     scale = jnp.max(jnp.abs(evals))
     close = jnp.abs(d) <= gap * jnp.where(scale > 0, scale, 1.0)
-    return jnp.where(close, 0.0, 1.0 / jnp.where(close, 1.0, d))
+    return jnp.where(close, 0.0, 1.0 / jnp.where(close, 1.0, d)), close.astype(evals.dtype)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
@@ -149,11 +158,13 @@ def _attach_bwd(config, res, cts):
     phi_bar = jnp.zeros_like(evecs) if phi_bar is None else phi_bar
 
     # 1 + 2 + 3: U_c (left factors) for C and M, all paired with right factors phi_i.
-    F = _gap_matrix(evals, gap)
-    K = F * (phi_bar.T @ evecs)  # K_ij = F_ij <phi_bar_i, phi_j>
-    left_c = evecs @ K.T  # column i: sum_j K_ij phi_j
+    F, close = _gap_matrix(evals, gap)
+    G = phi_bar.T @ evecs  # G_ij = <phi_bar_i, phi_j>
+    left_c = evecs @ (F * G).T  # column i: sum_j K_ij phi_j with K = F * G
     left_c = left_c + evecs * lam_bar[None, :]
-    left_m = left_c * evals[None, :] + 0.5 * evecs * jnp.sum(phi_bar * evecs, axis=0)[None, :]
+    # normalisation, extended to each cluster: keeping Phi_c^T M Phi_c = I fixes the symmetric in-cluster part
+    # c_ij = -1/2 phi_j^T dM phi_i (j = i: the unit norm; j != i in a cluster: orthogonality)
+    left_m = left_c * evals[None, :] + 0.5 * evecs @ (close * G).T
     if mode == "exact":
         rhs = -(phi_bar - M @ (evecs @ (evecs.T @ phi_bar)))
         if precond_fn == "dense":

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import os
+
+# JAX's CPU eigh calls OpenBLAS, whose threads fight XLA's on small machines (a 360 x 360 eigh: 1.9 s instead
+# of 25 ms under load); one BLAS thread per process keeps test times sane. Must be set before numpy loads.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 from pathlib import Path
 
 import jax

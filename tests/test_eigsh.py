@@ -166,9 +166,12 @@ def _losses(mesh, k, method, mass="lumped", vjp="exact"):
 def test_dense_vjp_matches_central_differences(mass):
     mesh = js.shapes.ellipsoid(1)
     eig_loss, heat_loss = _losses(mesh, 8, "dense", mass)
-    _fd_check(eig_loss, mesh.vertices, 1e-6)
-    _fd_check(heat_loss, mesh.vertices, 1e-6)
-    jax.test_util.check_grads(heat_loss, (mesh.vertices,), order=1, modes=["rev"], eps=1e-5)
+    # this mesh has a near-right angle (|cot| = 4e-3): the mixed Voronoi area switches formula there (continuous,
+    # with a kink), so its central differences use a step that stays on one side of the switch
+    h = 1e-7 if mass == "voronoi" else 1e-5
+    _fd_check(eig_loss, mesh.vertices, 1e-6, h=h)
+    _fd_check(heat_loss, mesh.vertices, 1e-6, h=h)
+    jax.test_util.check_grads(heat_loss, (mesh.vertices,), order=1, modes=["rev"], eps=h)
 
 
 def test_iterative_exact_vjp_equals_dense(shared_data):
@@ -189,43 +192,49 @@ def test_iterative_exact_vjp_equals_dense(shared_data):
     np.testing.assert_allclose(grads["lobpcg", "truncated"], grads["dense", "truncated"], atol=1e-6 * scale)
 
 
+CLUSTER_WEIGHTS = jnp.repeat(jnp.exp(-0.3 * jnp.array([0.0, 2.0, 6.0, 12.0])), jnp.array([1, 3, 5, 7]),
+                             total_repeat_length=16)
+
+
+def _projector_loss(mesh, method, weights):
+    """``sum_c g_c sum_{i in c} phi_i^T W phi_i`` over the clusters l = 0..3 of the sphere, with weights ``g_c``
+    constant on each cluster: a function of the clusters' spectral projectors only."""
+
+    def loss(v):
+        w, U = js.spectrum(mesh.replace(vertices=v), 16, method=method)
+        return jnp.sum(CLUSTER_WEIGHTS[None, :] * U**2 * weights[:, None])
+
+    return loss
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_repeated_eigenvalues_sphere(method):
     """Clusters 1, 3, 5, 7 on an icosphere: cluster-invariant losses get finite, correct gradients."""
     mesh = js.shapes.icosphere(2)
-    k = 16
     weights = jnp.asarray(np.random.default_rng(3).uniform(size=mesh.n_vertices))
 
     def eig_sum(v):
-        return jnp.sum(js.spectrum(mesh.replace(vertices=v), k, method=method)[0])
-
-    def heat(v):
-        w, U = js.spectrum(mesh.replace(vertices=v), k, method=method)
-        return jnp.sum(jnp.exp(-0.3 * w)[None, :] * U**2 * weights[:, None])
+        return jnp.sum(js.spectrum(mesh.replace(vertices=v), 16, method=method)[0])
 
     _fd_check(eig_sum, mesh.vertices, 1e-4)
-    _fd_check(heat, mesh.vertices, 1e-4)
+    _fd_check(_projector_loss(mesh, method, weights), mesh.vertices, 1e-4)
 
 
 def test_eigh_autodiff_fails_where_ours_does_not():
     mesh = js.shapes.icosphere(2)
     weights = jnp.asarray(np.random.default_rng(3).uniform(size=mesh.n_vertices))
 
-    def heat_eigh(v):
+    def loss_eigh(v):
         C, M = js.laplacian(mesh.replace(vertices=v))
         s = 1 / jnp.sqrt(M.diag)
-        w, U = jnp.linalg.eigh(C.todense() * s[:, None] * s[None, :])
+        _, U = jnp.linalg.eigh(C.todense() * s[:, None] * s[None, :])
         U = U[:, :16] * s[:, None]
-        return jnp.sum(jnp.exp(-0.3 * w[:16])[None, :] * U**2 * weights[:, None])
+        return jnp.sum(CLUSTER_WEIGHTS[None, :] * U**2 * weights[:, None])
 
-    def heat_ours(v):
-        w, U = js.spectrum(mesh.replace(vertices=v), 16, method="dense")
-        return jnp.sum(jnp.exp(-0.3 * w)[None, :] * U**2 * weights[:, None])
-
-    g_eigh = np.asarray(jax.grad(heat_eigh)(mesh.vertices))
-    _fd_check(heat_ours, mesh.vertices, 1e-4)  # finite and correct
+    g_eigh = np.asarray(jax.grad(loss_eigh)(mesh.vertices))
+    _fd_check(_projector_loss(mesh, "dense", weights), mesh.vertices, 1e-4)  # finite and correct
     # jnp.linalg.eigh differentiates 1 / (lambda_i - lambda_j) inside each cluster: NaN or garbage
     d = jnp.asarray(np.random.default_rng(0).standard_normal(mesh.vertices.shape))
     h = 1e-5
-    fd = float((heat_eigh(mesh.vertices + h * d) - heat_eigh(mesh.vertices - h * d)) / (2 * h))
+    fd = float((loss_eigh(mesh.vertices + h * d) - loss_eigh(mesh.vertices - h * d)) / (2 * h))
     assert (not np.isfinite(g_eigh).all()) or abs(float(np.vdot(g_eigh, d)) - fd) > 1e-2 * abs(fd)
