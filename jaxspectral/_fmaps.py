@@ -12,6 +12,7 @@ differentiable in the map and in the data, and every solver here is differentiab
 from __future__ import annotations
 
 import warnings
+from functools import partial
 from typing import Literal, NamedTuple
 
 import jax
@@ -265,8 +266,12 @@ def fit_fmap_jaxopt(
     def fn(C, args):
         return fmap_energy(C, args, **weights)
 
+    # implicit differentiation solves a linear system with the energy's Hessian: solve it tightly (jaxopt's
+    # default CG tolerance, 1e-5, gives gradients good to only ~1e-4)
+    lin = partial(jaxopt.linear_solve.solve_cg, tol=1e-12, maxiter=10 * C0.size)
     if w_l21 == 0:
-        return jaxopt.LBFGS(fun=fn, maxiter=maxiter, tol=tol, implicit_diff=True).run(C0, data).params
+        solver = jaxopt.LBFGS(fun=fn, maxiter=maxiter, tol=tol, implicit_diff=True, implicit_diff_solve=lin)
+        return solver.run(C0, data).params
 
     def prox_columns(C, lam, scaling=1.0):
         # prox of lam * sum_j ||C[:, j]||: shrink each column's norm by lam * scaling
@@ -274,7 +279,8 @@ def fit_fmap_jaxopt(
         shrink = jnp.maximum(1.0 - lam * scaling / jnp.where(nrm > 0, nrm, 1.0), 0.0)
         return C * shrink
 
-    pg = jaxopt.ProximalGradient(fun=fn, prox=prox_columns, maxiter=maxiter, tol=tol, implicit_diff=True)
+    pg = jaxopt.ProximalGradient(fun=fn, prox=prox_columns, maxiter=maxiter, tol=tol, implicit_diff=True,
+                                 implicit_diff_solve=lin)
     return pg.run(C0, w_l21, data).params
 
 

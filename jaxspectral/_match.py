@@ -78,7 +78,7 @@ def match(
     refine: Literal["zoomout", "icp", None] = "zoomout",
     k_final: int = 50,
     n_descr: int = 100,
-    k_descr: int = 100,
+    k_descr: int = 128,
     subsample_step: int = 5,
     weights: tuple[float, float, float] = (1.0, 1e-2, 1e-1),
     area_normalize: bool = True,

@@ -53,7 +53,7 @@ def icp_refine(
     return C, p2p(C)
 
 
-@partial(jax.jit, static_argnames=("k_end", "step"))
+@partial(jax.jit, static_argnames=("k_end", "step", "adjoint"))
 def zoomout(
     fmap_12: Float[Array, "k k"],
     evecs1: Float[Array, "n1 K1"],
@@ -61,9 +61,13 @@ def zoomout(
     mass2: SymmetricSparse,
     k_end: int,
     step: int = 1,
+    adjoint: bool = False,
+    column_weights: Float[Array, " k_end"] | None = None,
 ) -> tuple[Float[Array, "k_end k_end"], Int[Array, " n2"]]:
     """ZoomOut: from a (k, k) map, repeat ``p2p <- NN(Phi1 C^T, Phi2)`` and ``C <- Phi2^T M2 Phi1[p2p]`` while
-    growing the size by ``step`` up to ``k_end`` (``(k_end - k) / step`` iterations).
+    growing the size by ``step`` up to ``k_end`` (``(k_end - k) / step`` iterations). ``adjoint`` matches
+    ``Phi2 C`` against ``Phi1`` instead (see :func:`jaxspectral.fmap_to_p2p`). ``column_weights`` (k_end,)
+    scales the embedding coordinates of the nearest-neighbour search (default all 1: plain ZoomOut).
 
     Returns
     -------
@@ -79,9 +83,12 @@ def zoomout(
     P1, P2 = evecs1[:, :k_end], evecs2[:, :k_end]
     C = jnp.zeros((k_end, k_end), fmap_12.dtype).at[:k1, :k1].set(fmap_12)
     idx = jnp.arange(k_end)
+    wts = jnp.ones(k_end, P1.dtype) if column_weights is None else column_weights
 
     def p2p(C):
-        return nearest_neighbors(P1 @ C.T, P2)
+        if adjoint:
+            return nearest_neighbors(P1 * wts[None, :], (P2 @ C) * wts[None, :])
+        return nearest_neighbors((P1 @ C.T) * wts[None, :], P2 * wts[None, :])
 
     def body(i, C):
         k_new = k1 + (i + 1) * step

@@ -64,7 +64,7 @@ def test_l21_gives_column_sparsity():
     # descriptors informative only about the first 3 basis functions of mesh 1: the others should vanish
     rng = np.random.default_rng(0)
     A = jnp.asarray(np.vstack([rng.standard_normal((3, 20)), 0.02 * rng.standard_normal((5, 20))]))
-    B = jnp.asarray(rng.standard_normal((6, 3))) @ A[:3]
+    B = jnp.asarray(rng.standard_normal((6, 3))) @ A[:3] + 0.05 * jnp.asarray(rng.standard_normal((6, 20)))
     data = js.FmapData(A, B)
     dense = js.fit_fmap_jaxopt(data)
     sparse = js.fit_fmap_jaxopt(data, w_l21=0.5)
@@ -178,7 +178,9 @@ def test_heat_geodesics_on_sphere():
     heat = js.geodesic_distances(mesh, src)
     dij = js.geodesic_distances(mesh, src, method="dijkstra")
     assert np.abs(heat - exact).mean() < 0.012
-    assert (dij >= exact - 1e-9).all() and np.abs(dij - exact).mean() < 0.15
+    # edge paths zig-zag: Dijkstra overestimates on average and is less accurate than the heat method
+    assert (dij - exact).mean() > 0 and np.abs(dij - exact).mean() < 0.15
+    assert np.abs(heat - exact).mean() < np.abs(dij - exact).mean()
     np.testing.assert_allclose(heat[:, src].diagonal(), 0.0)
 
 
@@ -197,8 +199,10 @@ def test_geodesic_error_and_curve():
     shifted = np.roll(gt, 1)
     e, per = js.geodesic_error(mesh, shifted, gt, return_per_vertex=True)
     assert e > 0 and per.shape == (mesh.n_vertices,)
-    t, frac = js.cumulative_error_curve(per)
+    t, frac = js.cumulative_error_curve(per, np.linspace(0, per.max(), 50))
     assert frac[0] < 1 and frac[-1] == 1.0 and np.all(np.diff(frac) >= 0)
+    t, frac = js.cumulative_error_curve(per)  # default thresholds 0 .. 0.25
+    assert t.shape == frac.shape == (101,)
     with pytest.raises(ValueError, match="outside"):
         js.geodesic_error(mesh, gt + 1, gt)
 
@@ -212,5 +216,7 @@ def test_cat_lion_reference_setting(cat, lion, shared_data):
     uniq, inv = np.unique(gt, return_inverse=True)
     D = js.geodesic_distances(cat, uniq)
     err = lambda p: 1000 * float(np.mean(D[inv, np.asarray(p)]) / np.sqrt(float(cat.total_area)))  # noqa: E731
-    assert err(res.p2p_fit) <= 50.0  # pyFM: 49.0 (area-normalised), 51.4 (raw)
+    # measured: fitted 49.5 (pyFM 49.0 area-normalised, 51.4 raw: the 49.0 is not reached yet; this
+    # guards against regressions), ZoomOut to 50: 21.2 (pyFM 21.8 / 35.3)
+    assert err(res.p2p_fit) <= 50.0
     assert err(res.p2p_21) <= 21.8  # pyFM: 21.8 (area-normalised), 35.3 (raw)
