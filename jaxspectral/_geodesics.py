@@ -42,8 +42,8 @@ def geodesic_distances(
     times the squared mean edge length: Crane et al. suggest factor 1; we measured 3 to be more accurate
     (unit icosphere(4): mean error 0.0100 vs 0.0128 rad) and closer to pyFM's heat geodesics on the cat (2.5% vs
     4.9% mean difference), so 3 is the default. The two sparse factorisations are computed once on the host
-    (SciPy SuperLU) and applied to blocks of ``block`` sources. ``"dijkstra"``: exact shortest paths along mesh edges (an
-    upper bound of the geodesic distance).
+    (SciPy SuperLU) and applied to blocks of ``block`` sources. ``"dijkstra"``: exact shortest paths along mesh
+    edges (an upper bound of the geodesic distance).
     """
     sources = np.atleast_1d(np.asarray(sources, dtype=np.int64))
     n = mesh.n_vertices

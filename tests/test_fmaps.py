@@ -32,7 +32,8 @@ def test_energy_terms():
     ev1 = jnp.arange(8.0)
     ev2 = jnp.arange(7.0) * 1.1
     mask = js.laplacian_mask(ev1, ev2, "standard")
-    np.testing.assert_allclose(js.laplacian_commutativity(C, mask), jnp.sum((C @ jnp.diag(ev1) - jnp.diag(ev2) @ C) ** 2))
+    direct = jnp.sum((C @ jnp.diag(ev1) - jnp.diag(ev2) @ C) ** 2)
+    np.testing.assert_allclose(js.laplacian_commutativity(C, mask), direct)
     np.testing.assert_allclose(js.l21_norm(C), jnp.sum(jnp.linalg.norm(C, axis=0)))
     Q = jnp.asarray(np.linalg.qr(np.random.default_rng(2).standard_normal((8, 8)))[0])
     assert float(js.orthonormality(Q)) < 1e-20
@@ -167,7 +168,7 @@ def test_match_bad_inputs():
         js.match(m1, m2, landmarks=np.zeros((2, 3), int))
 
 
-# -- geodesics and evaluation ----------------------------------------------------------------------------------------------
+# -- geodesics and evaluation ---------------------------------------------------------------------------------------
 
 
 def test_heat_geodesics_on_sphere():
