@@ -27,7 +27,7 @@ def _float_dtype(v: np.ndarray, dtype: Any) -> Any:
             raise MeshError(f"vertex dtype must be float32 or float64, got {dt}")
         return dt
     if v.dtype in (np.float32, np.float64):
-        return v.dtype
+        return jax.dtypes.canonicalize_dtype(v.dtype)  # float64 input becomes float32 without jax_enable_x64
     return jnp.result_type(float)  # float64 with jax_enable_x64, else float32
 
 

@@ -197,8 +197,9 @@ def laplacian(mesh: Mesh, mass: MassType = "lumped") -> tuple[SymmetricSparse, S
     Examples
     --------
     >>> import jaxspectral as js
-    >>> C, M = js.laplacian(js.shapes.icosphere(1), mass="voronoi")
-    >>> C.shape, bool(abs(M.diag.sum() - 4 * 3.14159) < 0.6)
+    >>> mesh = js.shapes.icosphere(1)
+    >>> C, M = js.laplacian(mesh, mass="voronoi")
+    >>> C.shape, bool(abs(M.diag.sum() - mesh.total_area) < 1e-4)
     ((42, 42), True)
     """
     if mass not in _MASS_TYPES:

@@ -206,8 +206,8 @@ def test_descriptor_loss_gradients_through_lobpcg(kind):
     rng = np.random.default_rng(0)
     target = jnp.asarray(rng.uniform(size=(mesh.n_vertices, 8)))
 
-    def loss(v):
-        w, U = js.spectrum(mesh.replace(vertices=v), 24, method="lobpcg")
+    def loss(v, method="lobpcg"):
+        w, U = js.spectrum(mesh.replace(vertices=v), 24, method=method)
         if kind == "hks":
             d = js.hks(w, U, jnp.geomspace(0.01, 1.0, 8), scaled=True)
         else:
@@ -219,7 +219,9 @@ def test_descriptor_loss_gradients_through_lobpcg(kind):
     for seed in (0, 1):
         dv = jnp.asarray(np.random.default_rng(seed).standard_normal(v0.shape))
         h = 1e-5
-        fd = (loss(v0 + h * dv) - loss(v0 - h * dv)) / (2 * h)
+        # the reference differences use the dense solver: LOBPCG's own round-off (residual 1e-9) would
+        # dominate a central difference with step 1e-5
+        fd = (loss(v0 + h * dv, "dense") - loss(v0 - h * dv, "dense")) / (2 * h)
         np.testing.assert_allclose(jnp.vdot(g, dv), fd, rtol=1e-5)
 
 
