@@ -171,7 +171,13 @@ def _attach_bwd(config, res, cts):
             w = _dense_out_of_subspace(aux, evals, rhs)
         else:
             prec = None if precond_fn is None else partial(precond_fn, aux)
-            w, _, _ = projected_cg(C, M, evals, evecs, rhs, prec, cg_tol, cg_maxiter)
+            # eigenvalue-only losses have phi_bar = 0: skip the solve (and its preconditioner set-up) entirely
+            w = jax.lax.cond(
+                jnp.any(rhs != 0),
+                lambda r: projected_cg(C, M, evals, evecs, r, prec, cg_tol, cg_maxiter)[0],
+                jnp.zeros_like,
+                rhs,
+            )
         left_c = left_c + w
         left_m = left_m + w * evals[None, :]
     # Cbar = sym(left_c Phi^T), Mbar = -sym(left_m Phi^T), evaluated on the patterns only
