@@ -1,0 +1,151 @@
+"""Isospectralisation round_cuber -> round_cuber_out (k = 20): ours vs the paper's dense-eigh baseline, warm vs cold
+LOBPCG, and batched-spectrum throughput.
+
+Usage::
+
+    python benchmarks/bench_optimize.py            # 1k and 4k (baseline too), 16k ours only; 100 steps
+    python benchmarks/bench_optimize.py --quick    # 1k only, 10 steps (built-in shapes without ../shared)
+
+float64. The baseline is the way of Cosmo et al.: the Laplacian as a dense matrix, full ``jnp.linalg.eigh`` of
+``M^{-1/2} C M^{-1/2}`` differentiated by autodiff, with the same objective, regularisers, Adam and steps
+(``isospectralize(..., spectrum_fn=dense)``). Meshes at 4k / 16k are ``trimesh.remesh.subdivide`` once / twice
+of source and target (same connectivity); their targets are the subdivided target's lumped-mass spectrum. Reports
+time per step (median of the steps after the first; compile apart), the final mean relative error of the first
+20 non-zero eigenvalues (re-solved with shift-invert at the end), flipped / degenerate faces, warm vs cold LOBPCG
+(iterations, time per step), and meshes per second of ``batch_spectrum`` (vmap) vs a Python loop.
+Results: ``benchmarks/results/optimize.json`` (``optimize_quick.json`` with ``--quick``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import trimesh  # noqa: E402
+from _timing import Suite, ms, write_results  # noqa: E402
+from bench_operators import shared_dir  # noqa: E402
+
+import jaxspectral as js  # noqa: E402
+from jaxspectral import _batch as jb  # noqa: E402
+from jaxspectral import _optimize as jo  # noqa: E402
+
+K = 20
+
+
+def load_pair(quick: bool):
+    shared = shared_dir()
+    d = None if shared is None else shared / "data" / "isospectralization"
+    if d is not None and (d / "round_cuber_1000" / "mesh.vert").exists():
+        read = lambda name: (np.loadtxt(d / name / "mesh.vert"), np.loadtxt(d / name / "mesh.triv").astype(int) - 1)
+        (v, f), (vt, _) = read("round_cuber_1000"), read("round_cuber_out_1000")
+        return v, f, vt, "round_cuber_1000 -> round_cuber_out_1000"
+    m = js.shapes.icosphere(3)
+    v = np.asarray(m.vertices)
+    return v, np.asarray(m.faces), v * np.array([1.2, 1.0, 0.85]), "icosphere(3) -> stretched"
+
+
+def subdivide(v, f, vt, levels):
+    for _ in range(levels):
+        v2, f2 = trimesh.remesh.subdivide(v, f)
+        vt, _ = trimesh.remesh.subdivide(vt, f)
+        v, f = v2, f2
+    return v, f, vt
+
+
+def dense_spectrum_fn(mesh, k):
+    def fn(v):
+        C, M = js.laplacian(mesh.replace(vertices=v), mass="lumped")
+        s = 1.0 / jnp.sqrt(M.diag)
+        A = C.todense() * s[:, None] * s[None, :]
+        return jnp.linalg.eigh(0.5 * (A + A.T))[0][: k + 1]  # autodiff through the full eigh
+
+    return fn
+
+
+def run_one(mesh, target, steps, label, **kw):
+    t0 = time.perf_counter()
+    res = jo.isospectralize(mesh, target, K, steps, **kw)
+    total = time.perf_counter() - t0
+    w = np.asarray(js.spectrum(res.mesh, K + 1, method="shift_invert")[0])
+    h = res.history
+    q = jo.mesh_quality(res.mesh.vertices, mesh.faces, mesh.vertices)
+    row = {
+        "label": label, "n": mesh.n_vertices, "steps": len(h.loss), "total_s": total,
+        "step_median_s": float(np.median(h.time[1:])) if len(h.time) > 1 else float(h.time[0]),
+        "first_step_s": float(h.time[0]), "initial_error": float(h.metrics["eig_error"][0]),
+        "final_error": float(np.mean(np.abs(w[1:] / target[1 : K + 1] - 1))),
+        "solver_iterations_mean": float(np.mean(h.solver_iterations[1:])) if len(h.loss) > 1 else None,
+        "all_converged": bool(h.converged.all()), **q,
+    }
+    print(f"  {label:<26} n={row['n']:6d} steps={row['steps']:4d} step={ms(row['step_median_s']):>8} ms "
+          f"first={row['first_step_s']:.1f} s err {row['initial_error']:.4f} -> {row['final_error']:.4f} "
+          f"flipped={q['n_flipped']} degenerate={q['n_degenerate']} min_q={q['min_quality']:.3f} "
+          f"it={row['solver_iterations_mean']}", flush=True)
+    return row
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--baseline-steps-4k", type=int, default=5, help="dense baseline steps at 4k (slow)")
+    ap.add_argument("--full", action="store_true", help="also shift-invert at 16k")
+    ap.add_argument("--results-dir", default=None)
+    args = ap.parse_args(argv)
+    steps = args.steps or (10 if args.quick else 100)
+    v, f, vt, name = load_pair(args.quick)
+    levels = (0,) if args.quick else (0, 1, 2)
+    print(f"{name}, k = {K}, {steps} steps")
+    rows, warm_cold = [], []
+    for lvl in levels:
+        vs, fs, vts = subdivide(v, f, vt, lvl)
+        mesh, tmesh = js.Mesh(vs, fs), js.Mesh(vts, fs)
+        target = np.asarray(js.spectrum(tmesh, K + 1, method="shift_invert")[0])
+        n = mesh.n_vertices
+        rows.append(run_one(mesh, target, steps, "ours lobpcg (warm)", method="lobpcg"))
+        if n <= 5000 or args.full:
+            rows.append(run_one(mesh, target, steps, "ours shift-invert", method="shift_invert"))
+        if n <= 1500:
+            rows.append(run_one(mesh, target, steps, "dense eigh + autodiff", spectrum_fn=dense_spectrum_fn(mesh, K)))
+        elif n <= 5000 and not args.quick:
+            rows.append(run_one(mesh, target, args.baseline_steps_4k, "dense eigh + autodiff",
+                                spectrum_fn=dense_spectrum_fn(mesh, K)))
+        if lvl == min(levels[-1], 1):
+            ws = min(steps, 20)
+            for warm in (True, False):
+                r = run_one(mesh, target, ws, f"lobpcg {'warm' if warm else 'cold'}", method="lobpcg",
+                            warm_start=warm)
+                warm_cold.append({**r, "warm": warm})
+    # batched spectra throughput
+    base = js.Mesh(v, f)
+    B = 4 if args.quick else 8
+    V = base.vertices[None] * (1 + 0.05 * jax.random.normal(jax.random.key(0), (B, 1, 3)))
+    suite = Suite(repeat=2, min_time=1.0, rounds=2)
+    loop_dense = jax.jit(lambda x: js.spectrum(base.replace(vertices=x), K + 1, method="dense"))
+    suite.add_jax("vmap_dense", lambda x: jb.batch_spectrum(base, x, K + 1, method="dense"), V)
+    suite.add_host("loop_dense", lambda x: [jax.block_until_ready(loop_dense(x[b])) for b in range(B)], V)
+    suite.add_jax("vmap_shift_invert", lambda x: jb.batch_spectrum(base, x, K + 1, method="shift_invert"), V)
+    loop_si = jax.jit(lambda x: js.spectrum(base.replace(vertices=x), K + 1, method="shift_invert"))
+    suite.add_host("loop_shift_invert", lambda x: [jax.block_until_ready(loop_si(x[b])) for b in range(B)], V)
+    tim = suite.run()
+    throughput = {key: B / t["median_s"] for key, t in tim.items()}
+    print(f"batched spectra, B = {B}, n = {base.n_vertices}, k = {K + 1}: " +
+          ", ".join(f"{key} {val:.1f} meshes/s" for key, val in throughput.items()))
+    payload = {"quick": args.quick, "problem": name, "k": K, "steps": steps, "runs": rows, "warm_vs_cold": warm_cold,
+               "batch": {"B": B, "n": base.n_vertices, "timings": tim, "meshes_per_s": throughput}}
+    path = write_results("optimize_quick" if args.quick else "optimize", payload, args.results_dir)
+    print(f"wrote {path}")
+    return payload
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,179 @@
+"""Spectra and descriptors of many meshes with one connectivity: ``jax.vmap`` on one device, ``jax.shard_map`` over
+a device mesh (``jax.sharding``) to spread a collection over several devices.
+
+All meshes share ``mesh``'s faces (a deformation collection, an optimisation trajectory, a shape family); only the
+vertex positions ``(B, n, 3)`` differ. Solvers under ``vmap``:
+
+- ``"dense"``: batched ``eigh`` (small meshes; fastest per mesh below ~1-2k vertices).
+- ``"shift_invert"``: the SciPy callback runs the batch sequentially on the host
+  (``pure_callback(vmap_method="sequential")``); correct, no parallel speed-up.
+- ``"lobpcg"``: the JAX LOBPCG is batched, with one host-factorised preconditioner per mesh (built on the host
+  before the batched solve; the callback then solves the whole batch in one round trip). Forward only: the
+  factorisations need concrete positions, so it cannot run under ``jax.grad`` of the positions.
+
+With ``"dense"`` and ``"shift_invert"`` everything stays differentiable with respect to the batch of positions.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
+
+from ._descriptors import hks
+from ._eigsh import eigsh
+from ._mesh import Mesh
+from ._operators import laplacian
+
+__all__ = ["batch_laplacian", "batch_spectrum", "batch_hks", "sharded_spectrum"]
+
+
+def _check(mesh: Mesh, vertices: Any) -> Any:
+    shape = getattr(vertices, "shape", None)
+    if shape is None or len(shape) != 3 or tuple(shape[1:]) != (mesh.n_vertices, 3):
+        raise ValueError(f"vertices batch must have shape (B, {mesh.n_vertices}, 3); got {shape}")
+    return jnp.asarray(vertices, mesh.vertices.dtype)
+
+
+def batch_laplacian(mesh: Mesh, vertices: Any, mass: str = "lumped"):
+    """Stiffness and mass of every mesh of the batch: :class:`SymmetricSparse` with batched values ``(B, ...)``."""
+    vertices = _check(mesh, vertices)
+    return jax.vmap(lambda v: laplacian(mesh.replace(vertices=v), mass=mass))(vertices)
+
+
+def _lobpcg_preconditioners(C, M):
+    """One host factorisation per mesh, stacked into a batched preconditioner pytree (handles as leaves)."""
+    from ._precond import FactorizedPreconditioner
+
+    B = C.diag.shape[0]
+    take = lambda A, i: jax.tree_util.tree_map(lambda x: x[i], A)
+    precs = [FactorizedPreconditioner.build(take(C, i), take(M, i)) for i in range(B)]
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *precs)
+    return stacked, precs  # keep ``precs`` alive: the factors are freed with them
+
+
+@partial(jax.jit, static_argnames=("k", "mass", "method", "kwargs_items"))
+def _batch_solve(mesh, vertices, k, mass, method, kwargs_items, precond=None):
+    kwargs = dict(kwargs_items)
+
+    def one(v, p):
+        C, M = laplacian(mesh.replace(vertices=v), mass=mass)
+        extra = {"preconditioner": p} if p is not None else {}
+        return eigsh(C, M, k, method, **extra, **kwargs)
+
+    if precond is None:
+        return jax.vmap(lambda v: one(v, None))(vertices)
+    return jax.vmap(one)(vertices, precond)
+
+
+def batch_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", method: str = "dense",
+                   **kwargs: Any):
+    """The ``k`` smallest eigenpairs of every mesh ``mesh.replace(vertices=vertices[b])``, vectorised.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Gives the connectivity (its own positions are not used).
+    vertices : (B, n, 3)
+    k : int
+    mass : {"lumped", "voronoi", "fem"}
+    method : {"dense", "shift_invert", "lobpcg"}
+        See the module docstring. ``"auto"`` is not allowed (the choice must not depend on the batch).
+    **kwargs
+        :func:`jaxspectral.eigsh` options (hashable values: ``tol``, ``vjp``, ``throw``, ``return_info``,
+        ``guard``, ``maxiter``...).
+
+    Returns
+    -------
+    evals : (B, k), evecs : (B, n, k) (and :class:`EigshInfo` with (B, ...) fields with ``return_info=True``),
+    equal to a loop of :func:`jaxspectral.eigsh` over the batch.
+    """
+    if method not in ("dense", "shift_invert", "lobpcg"):
+        raise ValueError(f"method must be 'dense', 'shift_invert' or 'lobpcg' for a batch; got {method!r}")
+    vertices = _check(mesh, vertices)
+    items = tuple(sorted(kwargs.items()))
+    if method == "lobpcg" and "preconditioner" not in kwargs:
+        C, M = batch_laplacian(mesh, vertices, mass)
+        precond, keep = _lobpcg_preconditioners(C, M)
+        out = _batch_solve(mesh, vertices, k, mass, method, items, precond)
+        jax.block_until_ready(out)
+        del keep
+        return out
+    return _batch_solve(mesh, vertices, k, mass, method, items)
+
+
+def batch_hks(mesh: Mesh, vertices: Any, k: int, times: Any, mass: str = "lumped", method: str = "dense",
+              scaled: bool = False, **kwargs: Any):
+    """Heat kernel signatures ``(B, n, t)`` of every mesh of the batch (``k`` eigenpairs each)."""
+    evals, evecs = batch_spectrum(mesh, vertices, k, mass, method, **kwargs)[:2]
+    times = jnp.asarray(times, evals.dtype)
+    return jax.vmap(lambda w, U: hks(w, U, times, scaled=scaled))(evals, evecs)
+
+
+def sharded_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", method: str = "dense",
+                     devices: Any = None, **kwargs: Any):
+    """:func:`batch_spectrum` spread over devices: the batch axis is sharded over a 1-D ``jax.sharding.Mesh``
+    (axis ``"batch"``) and each device solves its slice (``jax.shard_map``; ``lax.map`` within a device).
+
+    The batch is padded (repeating its last mesh) to a multiple of the device count and the padding dropped
+    (then the result is assembled on the host and returned unsharded).
+    ``method`` is ``"dense"`` or ``"shift_invert"`` (host callbacks run per device); LOBPCG's host
+    preconditioners are not sharded.
+
+    Parameters
+    ----------
+    devices : sequence of jax devices, optional
+        Default ``jax.devices()``.
+
+    **kwargs
+        :func:`jaxspectral.eigsh` options; ``throw`` defaults to False here (check ``info.converged`` with
+        ``return_info=True``).
+
+    Returns
+    -------
+    evals (B, k), evecs (B, n, k): arrays sharded over the batch axis when ``B`` is a multiple of the device
+    count, equal to :func:`batch_spectrum`.
+    """
+    if method not in ("dense", "shift_invert"):
+        raise ValueError(f"sharded_spectrum supports method 'dense' or 'shift_invert'; got {method!r}")
+    vertices = _check(mesh, vertices)
+    devices = list(jax.devices() if devices is None else devices)
+    nd = len(devices)
+    B = vertices.shape[0]
+    pad = (-B) % nd
+    if pad:
+        vertices = jnp.concatenate([vertices, jnp.repeat(vertices[-1:], pad, axis=0)])
+    dmesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    spec = PartitionSpec("batch")
+    vertices = jax.device_put(vertices, NamedSharding(dmesh, spec))
+    # no in-kernel convergence check (equinox.error_if is a host callback: concurrent callbacks from several
+    # devices were seen to deadlock the multi-device CPU runtime); pass return_info=True and check ``converged``
+    kwargs.setdefault("throw", False)
+    items = tuple(sorted(kwargs.items()))
+
+    def one(x):
+        C, M = laplacian(mesh.replace(vertices=x), mass=mass)
+        return eigsh(C, M, k, method, **dict(items))
+
+    def local(v):
+        # lax.map, not vmap, over a device's slice: a batched dense eigh inside shard_map deadlocked the
+        # multi-device CPU runtime (>= 2 meshes per device, jax 0.10.2); the devices still run in parallel
+        return jax.lax.map(one, v)
+
+    # check_vma=False: the convergence check (equinox.error_if, a cond) has device-invariant branches
+    fn = jax.jit(jax.shard_map(local, mesh=dmesh, in_specs=spec, out_specs=spec, check_vma=False))
+    out = fn(vertices)
+    if pad:
+        # drop the padding without a cross-device program (an eager gather on the sharded result compiles an
+        # all-gather, which was seen to stall the multi-device CPU runtime): assemble the shards on the host
+        out = jax.tree_util.tree_map(lambda x: jnp.asarray(_host_concat(x)[:B]), out)
+    return out
+
+
+def _host_concat(x: jax.Array) -> np.ndarray:
+    shards = sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0)
+    return np.concatenate([np.asarray(s.data) for s in shards], axis=0)

@@ -1,0 +1,644 @@
+r"""Gradient-based shape optimisation through the eigensolver: spectral losses, geometric regularisers, Adam, and
+an isospectralisation driver (Cosmo, Panine, Rampini, Ovsjanikov, Bronstein, Rodola, "Isospectralization, or how
+to hear shape, style, and correspondence", CVPR 2019).
+
+Building blocks (pure JAX functions, differentiable, float32/float64):
+
+- spectral losses: :func:`eigenvalue_loss` (``1/i``-weighted, absolute or relative), :func:`eigenvalue_error`
+  (mean relative error, the reported metric), :func:`hks_loss`, :func:`wks_loss` (descriptor matching on a mesh
+  with the same connectivity as the target);
+- regularisers of the displacement ``d = v - v0`` or the positions: :func:`laplacian_smoothness`,
+  :func:`bilaplacian_smoothness`, :func:`l2_displacement`, :func:`volume_change` (signed volume of a closed
+  surface), :func:`area_change`, :func:`flip_barrier` (signed area relative to the initial mesh: penalises faces
+  about to flip or collapse) and :func:`quality_barrier` (triangle aspect ratio, against slivers);
+- :func:`mesh_quality` (host check: flipped and degenerate faces);
+- :func:`adam_init` / :func:`adam_update`: a small Adam;
+- drivers: :func:`optimize_shape` (any loss of positions and eigenpairs) and :func:`isospectralize` (the preset).
+
+Optimiser. Adam, hand-rolled (about 15 lines): Cosmo et al. use Adam, and the problem wants exactly its
+properties -- per-coordinate step normalisation (the spectral gradient spans orders of magnitude between vertices),
+robustness to the noisy, non-smooth objective (eigenvalue crossings), a fixed cost per step, and nothing but the
+current gradient. optax (the usual home of Adam) is not a dependency; optimistix's and jaxopt's minimisers (BFGS,
+nonlinear CG, LBFGS) own the iteration loop and do line searches, so they cannot carry the eigensolver's warm start
+and preconditioner from step to step, change regulariser weights on a schedule, report progress or stop early
+without re-implementing their loops, and their line searches need several eigensolves per step; their Adam is
+optax's. A pure ``(grads, state) -> (updates, state)`` function composes with ``jit`` and keeps one compilation.
+
+Eigensolver. Each step solves for the ``k + 1`` smallest pairs (the zero eigenvalue included) with
+:func:`jaxspectral.eigsh`. ``method="lobpcg"`` (``"auto"`` above :data:`AUTO_LOBPCG_N` vertices) warm-starts from
+the previous step's eigenvectors (``x0=``) and uses a host factorisation of ``C + s M`` as preconditioner,
+refactorised every ``precond_every`` steps outside ``jit`` (the factor handle is a traced leaf: no recompilation).
+``"shift_invert"`` and ``"dense"`` are cold solves. Eigenvalue-only losses use ``vjp="truncated"``, which is exact
+for eigenvalue gradients.
+
+Boundaries and planar meshes. The operators impose the natural (Neumann) condition on boundaries; the
+optimisation keeps it (Dirichlet spectra are not implemented here). For a planar mesh (all ``z == 0``) the
+``z`` coordinate is frozen (``free`` mask), so the mesh stays in the plane; ``fixed`` vertices (e.g. a boundary
+to keep) can be frozen too.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._descriptors import hks, wks
+from ._eigsh import eigsh
+from ._geometry import _face_cross, squared_edge_lengths
+from ._mesh import Mesh
+from ._operators import laplacian
+from ._sparse import SymmetricSparse
+
+__all__ = [
+    "AdamState",
+    "adam_init",
+    "adam_update",
+    "cosine_decay",
+    "eigenvalue_loss",
+    "eigenvalue_error",
+    "hks_loss",
+    "wks_loss",
+    "laplacian_smoothness",
+    "bilaplacian_smoothness",
+    "l2_displacement",
+    "signed_volume",
+    "volume_change",
+    "area_change",
+    "flip_barrier",
+    "quality_barrier",
+    "triangle_quality",
+    "mesh_quality",
+    "IsoWeights",
+    "OptimizeHistory",
+    "OptimizeResult",
+    "optimize_shape",
+    "isospectralize",
+]
+
+
+# -- Adam --------------------------------------------------------------------------------------------------------
+
+
+class AdamState(NamedTuple):
+    """Adam moments (pytrees like the parameters) and the step count."""
+
+    count: Array
+    mu: Any
+    nu: Any
+
+
+def adam_init(params: Any) -> AdamState:
+    """Zero moments for ``params`` (any pytree of arrays)."""
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
+    return AdamState(jnp.zeros((), jnp.int32), zeros, zeros)
+
+
+def adam_update(grads: Any, state: AdamState, lr: float | Array, b1: float = 0.9, b2: float = 0.999,
+                eps: float = 1e-8) -> tuple[Any, AdamState]:
+    """One Adam step (Kingma & Ba 2015): returns the *updates* (to add to the parameters) and the new state."""
+    count = state.count + 1
+    mu = jax.tree_util.tree_map(lambda m, g: b1 * m + (1 - b1) * g, state.mu, grads)
+    nu = jax.tree_util.tree_map(lambda v, g: b2 * v + (1 - b2) * g * g, state.nu, grads)
+    c1 = 1 - b1 ** count.astype(jnp.result_type(float))
+    c2 = 1 - b2 ** count.astype(jnp.result_type(float))
+    upd = jax.tree_util.tree_map(lambda m, v: -lr * (m / c1) / (jnp.sqrt(v / c2) + eps), mu, nu)
+    return upd, AdamState(count, mu, nu)
+
+
+def cosine_decay(step: int | Array, steps: int, target: float = 0.05) -> Array:
+    """Regulariser weight schedule of Cosmo et al.: from 1 down to ``target`` along half a cosine over the first
+    ``steps / 2`` steps, then constant at ``target``."""
+    half = max(steps / 2.0, 1.0)
+    c = 0.5 * (1.0 + jnp.cos(jnp.pi * jnp.minimum(jnp.asarray(step, float), half) / half))
+    return (1.0 - target) * c + target
+
+
+# -- spectral losses -----------------------------------------------------------------------------------------------
+
+
+def _index_weights(k: int, weighting: str | Array | None, dtype) -> Array:
+    if weighting is None or (isinstance(weighting, str) and weighting == "none"):
+        return jnp.ones(k, dtype)
+    if isinstance(weighting, str):
+        if weighting != "inverse_index":
+            raise ValueError(f"unknown weighting {weighting!r}; expected 'inverse_index', 'none' or an array")
+        return 1.0 / jnp.arange(1, k + 1, dtype=dtype)
+    return jnp.asarray(weighting, dtype)
+
+
+def eigenvalue_loss(evals: Float[Array, " k"], target: Float[Array, " k"], *, weighting: Any = "inverse_index",
+                    relative: bool = False) -> Array:
+    r"""Weighted eigenvalue matching, ``mean_i (w_i r_i)^2``.
+
+    ``r_i = lambda_i - mu_i`` (absolute, as Cosmo et al.) or ``(lambda_i - mu_i) / mu_i`` (relative) and
+    ``w_i = 1 / i`` (``i = 1..k``, Cosmo et al.'s weighting: low frequencies, which carry the coarse shape, count
+    most). Pass the *non-zero* eigenvalues, aligned: ``evals[1:k+1]`` against ``target[1:k+1]`` on a connected
+    mesh.
+
+    Parameters
+    ----------
+    evals, target : (k,)
+    weighting : "inverse_index", "none", or a (k,) array of weights
+    relative : bool
+    """
+    evals = jnp.asarray(evals)
+    target = jnp.asarray(target, evals.dtype)
+    r = evals - target
+    if relative:
+        r = r / target
+    w = _index_weights(evals.shape[0], weighting, evals.dtype)
+    return jnp.mean((w * r) ** 2)
+
+
+def eigenvalue_error(evals: Float[Array, " k"], target: Float[Array, " k"]) -> Array:
+    """Mean relative error ``mean_i |lambda_i / mu_i - 1|`` (pass non-zero eigenvalues)."""
+    target = jnp.asarray(target, jnp.asarray(evals).dtype)
+    return jnp.mean(jnp.abs(evals / target - 1.0))
+
+
+def _mass_weighted_mse(a: Array, b: Array, mass_diag: Array) -> Array:
+    scale = jnp.mean(jnp.abs(b), axis=0, keepdims=True)  # per column, so every time / energy counts alike
+    scale = jnp.where(scale > 0, scale, 1.0)
+    diff = (a - b) / scale
+    return jnp.sum(mass_diag[:, None] * diff**2) / (jnp.sum(mass_diag) * a.shape[1])
+
+
+def hks_loss(evals: Float[Array, " k"], evecs: Float[Array, "n k"], target: Float[Array, "n t"],
+             times: Float[Array, " t"], mass_diag: Float[Array, " n"], *, scaled: bool = False) -> Array:
+    """Heat kernel signature matching (same connectivity, vertex-to-vertex correspondence): area-weighted mean
+    squared difference, each time normalised by the target's mean magnitude.
+
+    ``mass_diag`` (n,) weighs vertices (e.g. ``M.diag`` of the current or the target mesh).
+    """
+    return _mass_weighted_mse(hks(evals, evecs, times, scaled=scaled), target, mass_diag)
+
+
+def wks_loss(evals: Float[Array, " k"], evecs: Float[Array, "n k"], target: Float[Array, "n e"],
+             energies: Float[Array, " e"], sigma: Array, mass_diag: Float[Array, " n"], *,
+             scaled: bool = False) -> Array:
+    """Wave kernel signature matching; as :func:`hks_loss`."""
+    return _mass_weighted_mse(wks(evals, evecs, energies, sigma, scaled=scaled), target, mass_diag)
+
+
+# -- regularisers --------------------------------------------------------------------------------------------------
+
+
+def laplacian_smoothness(displacement: Float[Array, "n 3"], stiffness: SymmetricSparse,
+                         mass: SymmetricSparse | None = None) -> Array:
+    r"""``sum_c ||C d_c||^2`` (or ``d^T C M^{-1} C d`` style with ``mass``: ``||M^{-1/2} C d||^2``), the
+    squared Laplacian of the displacement: small when the displacement is smooth. ``stiffness`` is usually the
+    initial mesh's (fixed) stiffness; then this is a quadratic form. Normalised by the number of vertices."""
+    cd = stiffness @ displacement
+    if mass is not None:
+        cd = cd / jnp.sqrt(mass.diag)[:, None]
+    return jnp.sum(cd**2) / displacement.shape[0]
+
+
+def bilaplacian_smoothness(displacement: Float[Array, "n 3"], stiffness: SymmetricSparse,
+                           mass: SymmetricSparse) -> Array:
+    r"""Bi-Laplacian (thin-plate) energy ``sum_c d_c^T C M^{-1} C d_c / area`` (lumped/diagonal ``mass``)."""
+    if not mass.is_diagonal:
+        raise ValueError("bilaplacian_smoothness needs a diagonal (lumped or voronoi) mass")
+    cd = stiffness @ displacement
+    return jnp.sum(cd**2 / mass.diag[:, None]) / jnp.sum(mass.diag)
+
+
+def l2_displacement(displacement: Float[Array, "n 3"], mass_diag: Float[Array, " n"] | None = None) -> Array:
+    """Mean squared displacement, area-weighted with ``mass_diag`` (n,)."""
+    if mass_diag is None:
+        return jnp.mean(jnp.sum(displacement**2, axis=1))
+    return jnp.sum(mass_diag * jnp.sum(displacement**2, axis=1)) / jnp.sum(mass_diag)
+
+
+def signed_volume(vertices: Float[Array, "n 3"], faces: Any) -> Array:
+    """Signed volume enclosed by a closed, consistently oriented surface (positive for outward normals)."""
+    faces = jnp.asarray(faces)
+    p = vertices[faces]
+    return jnp.sum(jnp.einsum("md,md->m", p[:, 0], jnp.cross(p[:, 1], p[:, 2]))) / 6.0
+
+
+def volume_change(vertices: Float[Array, "n 3"], faces: Any, volume0: float | Array) -> Array:
+    """``((V - V0) / V0)^2`` with ``V`` the signed volume (closed surfaces)."""
+    return ((signed_volume(vertices, faces) - volume0) / volume0) ** 2
+
+
+def area_change(vertices: Float[Array, "n 3"], faces: Any, area0: float | Array) -> Array:
+    """``((A - A0) / A0)^2`` with ``A`` the total surface area (planar meshes, open surfaces)."""
+    x = _face_cross(vertices, jnp.asarray(faces))
+    area = 0.5 * jnp.sum(jnp.sqrt(jnp.sum(x * x, axis=1) + jnp.finfo(x.dtype).tiny))
+    return ((area - area0) / area0) ** 2
+
+
+def _reference_normals(vertices0: Array, faces: Array) -> Array:
+    """Initial face normals scaled by 1 / (2 A0): ``dot(cross(v), n0s) = A / A0`` with sign (flip) information."""
+    x0 = _face_cross(vertices0, faces)
+    return x0 / jnp.sum(x0 * x0, axis=1, keepdims=True)
+
+
+def flip_barrier(vertices: Float[Array, "n 3"], faces: Any, vertices0: Float[Array, "n 3"],
+                 threshold: float = 0.1) -> Array:
+    r"""Penalty on faces about to flip (normal reversed relative to the initial mesh) or collapse.
+
+    ``s_f = <cross_f(v), n0_f> / (2 A0_f)`` is the face's signed area relative to the initial one, projected on
+    its initial normal (1 unchanged, 0 degenerate or edge-on, < 0 flipped; for a planar mesh exactly the signed area
+    ratio). Penalty ``mean_f relu(1 - s_f / threshold)^2``: zero for faces keeping at least ``threshold`` of their
+    area along the initial normal, growing quadratically (C1) below it.
+    """
+    faces = jnp.asarray(faces)
+    s = jnp.sum(_face_cross(vertices, faces) * _reference_normals(vertices0, faces), axis=1)
+    return jnp.mean(jax.nn.relu(1.0 - s / threshold) ** 2)
+
+
+def triangle_quality(vertices: Float[Array, "n 3"], faces: Any) -> Float[Array, " m"]:
+    r"""Aspect-ratio quality ``q = 4 sqrt(3) A / (l_0^2 + l_1^2 + l_2^2)`` in ``[0, 1]`` (1 equilateral, 0
+    degenerate), per face."""
+    faces = jnp.asarray(faces)
+    x = _face_cross(vertices, faces)
+    area = 0.5 * jnp.sqrt(jnp.sum(x * x, axis=1) + jnp.finfo(x.dtype).tiny)
+    l2 = squared_edge_lengths(vertices, faces)
+    return 4.0 * math.sqrt(3.0) * area / jnp.sum(l2, axis=1)
+
+
+def quality_barrier(vertices: Float[Array, "n 3"], faces: Any, threshold: float | Array = 0.1) -> Array:
+    """``mean_f relu(1 - q_f / threshold)^2`` with ``q`` from :func:`triangle_quality`: keeps triangles from
+    turning into slivers or needles. ``threshold`` may be per face (e.g. a fraction of the initial quality)."""
+    q = triangle_quality(vertices, faces)
+    return jnp.mean(jax.nn.relu(1.0 - q / threshold) ** 2)
+
+
+def mesh_quality(vertices: Any, faces: Any, vertices0: Any | None = None, degenerate_quality: float = 1e-3
+                 ) -> dict[str, Any]:
+    """Host check of a deformed mesh: number of flipped faces (normal reversed relative to ``vertices0``),
+    degenerate faces (quality below ``degenerate_quality``, or zero area by :class:`~jaxspectral.Mesh`'s rule)
+    and the minimum quality."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    p = v[f]
+    x = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    area = 0.5 * np.linalg.norm(x, axis=1)
+    l2 = np.stack([np.sum((p[:, (k + 1) % 3] - p[:, (k + 2) % 3]) ** 2, axis=1) for k in range(3)], axis=1)
+    q = 4.0 * math.sqrt(3.0) * area / np.maximum(np.sum(l2, axis=1), np.finfo(float).tiny)
+    out = {"n_degenerate": int(np.sum((q < degenerate_quality) | (area <= 1e-10 * l2.max(axis=1)))),
+           "min_quality": float(q.min()), "n_faces": int(f.shape[0])}
+    if vertices0 is not None:
+        p0 = np.asarray(vertices0, np.float64)[f]
+        x0 = np.cross(p0[:, 1] - p0[:, 0], p0[:, 2] - p0[:, 0])
+        out["n_flipped"] = int(np.sum(np.sum(x * x0, axis=1) <= 0))
+    return out
+
+
+# -- drivers -------------------------------------------------------------------------------------------------------
+
+
+class OptimizeHistory(NamedTuple):
+    """Per-step records (NumPy arrays of length ``n_steps``), ready to plot.
+
+    ``loss``: total objective; ``metrics``: dict of per-term arrays (e.g. ``"spectral"``, ``"eig_error"``,
+    regulariser values, ``"decay"``); ``solver_iterations``: eigensolver iterations (LOBPCG; 0 dense, -1 ARPACK);
+    ``converged``: all pairs converged; ``time``: wall seconds per step (host view, incl. preconditioner builds).
+    """
+
+    step: np.ndarray
+    loss: np.ndarray
+    metrics: dict[str, np.ndarray]
+    solver_iterations: np.ndarray
+    converged: np.ndarray
+    time: np.ndarray
+
+
+class OptimizeResult(NamedTuple):
+    """``mesh``: optimised mesh (same topology); ``evals``: the last step's ``k + 1`` eigenvalues (before its
+    update); ``history``; ``stopped``: why the loop ended (``"steps"``, ``"tol"``, ``"patience"``,
+    ``"callback"``, ``"nonfinite"``); ``compile_time``: seconds of the first step beyond the median."""
+
+    mesh: Mesh
+    evals: np.ndarray | None
+    history: OptimizeHistory
+    stopped: str
+    compile_time: float
+
+
+#: ``method="auto"`` in :func:`optimize_shape`: SciPy shift-invert (cold) up to this many vertices on CPU, warm-started
+#: LOBPCG above (measured crossover on 2 CPU cores, ``benchmarks/bench_optimize.py``) and on accelerators.
+AUTO_LOBPCG_N = 8000
+
+LossFn = Callable[..., tuple[Array, dict[str, Array]]]
+
+
+def optimize_shape(
+    mesh: Mesh,
+    loss_fn: LossFn,
+    steps: int,
+    *,
+    k: int | None = None,
+    lr: float = 1e-3,
+    method: str = "auto",
+    mass: str = "lumped",
+    vjp: str = "truncated",
+    guard: int = 10,
+    eig_tol: float | None = None,
+    maxiter: int = 200,
+    precond_every: int = 10,
+    warm_start: bool = True,
+    free: Any = None,
+    fixed: Any = None,
+    decay_target: float = 0.05,
+    grad_clip: float | None = None,
+    tol: float | None = None,
+    tol_metric: str = "eig_error",
+    patience: int | None = None,
+    verbose: bool | int = False,
+    callback: Callable[[int, dict[str, float]], bool | None] | None = None,
+) -> OptimizeResult:
+    r"""Minimise ``loss_fn`` over the vertex positions with Adam, through the eigensolver.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Initial shape; its topology is kept.
+    loss_fn : callable
+        ``loss_fn(vertices, evals, evecs, decay) -> (loss, metrics)``: ``evals (k + 1,)``/``evecs (n, k + 1)``
+        are the current smallest eigenpairs (``None`` when ``k is None``), ``decay`` the scheduled regulariser
+        factor (:func:`cosine_decay`), ``metrics`` a dict of scalars recorded in the history. Pure JAX.
+    steps : int
+        Maximum number of steps (also sets the decay schedule).
+    k : int, optional
+        Number of non-zero eigenvalues wanted; ``k + 1`` pairs are solved each step. ``None``: no eigensolve
+        (the loss computes whatever it needs, e.g. the dense baseline).
+    lr : float
+        Adam step size (in the units of the coordinates).
+    method : {"auto", "lobpcg", "shift_invert", "dense"}
+        Eigensolver (see module docstring); ``"lobpcg"`` warm-starts from the previous eigenvectors;
+        ``"auto"``: shift-invert up to :data:`AUTO_LOBPCG_N` vertices on CPU, else LOBPCG.
+    mass, vjp, guard, eig_tol, maxiter
+        Passed to :func:`laplacian` / :func:`eigsh` (``vjp="exact"`` when the loss uses eigenvectors). LOBPCG's
+        ``eig_tol`` defaults to 1e-6 (float64): eigenvalues are then exact to ~1e-12 relative, plenty for a
+        gradient step, at half the iterations of the 1e-9 default.
+    precond_every : int
+        LOBPCG: refactorise the preconditioner ``C + s M`` (host) every this many steps.
+    warm_start : bool
+        LOBPCG: start from the previous step's eigenvectors (else from the same random block every step).
+    free : (n, 3) bool, optional
+        Coordinates allowed to move. Default: all, except ``z`` for a planar mesh (all ``z == 0``).
+    fixed : (n,) bool or int indices, optional
+        Vertices that do not move.
+    decay_target : float
+        Final value of the cosine decay passed to ``loss_fn``.
+    grad_clip : float, optional
+        Clip each gradient entry to ``[-grad_clip, grad_clip]`` before Adam (Cosmo et al. clip at 1e-4).
+    tol, tol_metric : early stop when ``metrics[tol_metric] <= tol``.
+    patience : int, optional
+        Early stop when the loss has not improved for this many steps.
+    verbose : bool or int
+        Print progress every ``verbose`` steps (``True``: 10 lines over the run).
+    callback : callable, optional
+        ``callback(step, record)`` after every step with the host record (floats); returning True stops.
+
+    Returns
+    -------
+    OptimizeResult
+
+    Notes
+    -----
+    The step ``(v, adam_state, x0, preconditioner, decay) -> ...`` is jitted once; the preconditioner handle,
+    the warm start and the decay are traced, so no step recompiles. Each step does one eigensolve and one
+    backward pass through the custom VJP (no differentiation through solver iterations).
+    """
+    from ._precond import FactorizedPreconditioner
+
+    v0 = mesh.vertices
+    n = mesh.n_vertices
+    dtype = v0.dtype
+    if method not in ("auto", "lobpcg", "shift_invert", "dense"):
+        raise ValueError(f"method must be 'auto', 'lobpcg', 'shift_invert' or 'dense'; got {method!r}")
+    v0 = mesh.vertices
+    n = mesh.n_vertices
+    if method == "auto":
+        method = "shift_invert" if (jax.default_backend() == "cpu" and n <= AUTO_LOBPCG_N) else "lobpcg"
+    if eig_tol is None and method == "lobpcg":
+        eig_tol = 1e-6 if dtype == jnp.float64 else 1e-3
+    dtype = v0.dtype
+    if free is None:
+        planar = bool(np.all(np.asarray(v0)[:, 2] == 0))
+        free = np.ones((n, 3), bool)
+        if planar:
+            free[:, 2] = False
+    free = np.array(free, bool).reshape(n, 3)
+    if fixed is not None:
+        fx = np.asarray(fixed)
+        free[fx if fx.dtype != bool else np.flatnonzero(fx)] = False
+    free_j = jnp.asarray(free, dtype)
+    n_eig = None if k is None else k + 1
+    use_lobpcg = method == "lobpcg" and k is not None
+
+    def objective(v, x0, precond, decay):
+        if n_eig is None:
+            loss, metrics = loss_fn(v, None, None, decay)
+            return loss, (metrics, x0, jnp.asarray(0), jnp.asarray(True), jnp.zeros(0, dtype))
+        C, M = laplacian(mesh.replace(vertices=v), mass=mass)
+        kw: dict[str, Any] = dict(vjp=vjp, return_info=True, throw=False, tol=eig_tol)
+        if use_lobpcg:
+            kw.update(x0=x0, preconditioner=precond, guard=guard, maxiter=maxiter)
+        evals, evecs, info = eigsh(C, M, n_eig, method, **kw)
+        loss, metrics = loss_fn(v, evals, evecs, decay)
+        new_x0 = jax.lax.stop_gradient(evecs) if use_lobpcg else x0
+        return loss, (metrics, new_x0, info.iterations, jnp.all(info.converged), jax.lax.stop_gradient(evals))
+
+    grad_fn = jax.value_and_grad(objective, has_aux=True)
+
+    @jax.jit
+    def step_fn(v, state, x0, precond, decay, lr_):
+        (loss, (metrics, new_x0, iters, conv, evals)), g = grad_fn(v, x0, precond, decay)
+        g = g * free_j
+        if grad_clip is not None:
+            g = jnp.clip(g, -grad_clip, grad_clip)
+        upd, state = adam_update(g, state, lr_)
+        return v + upd * free_j, state, new_x0, loss, metrics, iters, conv, evals
+
+    x0 = None
+    x0_cold = None
+    precond = None
+    if use_lobpcg:
+        x0_cold = jax.random.normal(jax.random.key(0), (n, n_eig), dtype)
+        x0 = x0_cold
+    v = v0
+    state = adam_init(v)
+    every = max(steps // 10, 1) if verbose is True else int(verbose)
+    rec: dict[str, list] = {"loss": [], "iters": [], "conv": [], "time": []}
+    mrec: dict[str, list] = {}
+    best, since_best, stopped, evals_last = np.inf, 0, "steps", None
+    done = 0
+    for i in range(steps):
+        t0 = time.perf_counter()
+        if use_lobpcg and (precond is None or i % max(precond_every, 1) == 0):
+            C, M = laplacian(mesh.replace(vertices=v), mass=mass)
+            precond = FactorizedPreconditioner.build(C, M)
+        decay = cosine_decay(i, steps, decay_target).astype(dtype)
+        start = x0 if (warm_start or x0 is None) else x0_cold
+        v_new, state, x0_new, loss, metrics, iters, conv, evals = step_fn(v, state, start, precond, decay,
+                                                                           jnp.asarray(lr, dtype))
+        loss_f = float(loss)
+        dt = time.perf_counter() - t0
+        record = {"loss": loss_f, **{key: float(val) for key, val in metrics.items()}, "decay": float(decay),
+                  "solver_iterations": int(iters), "converged": bool(conv), "time": dt}
+        if not np.isfinite(loss_f):
+            stopped = "nonfinite"
+            break
+        v, x0 = v_new, x0_new
+        evals_last = np.asarray(evals) if n_eig is not None else None
+        done = i + 1
+        rec["loss"].append(loss_f)
+        rec["iters"].append(int(iters))
+        rec["conv"].append(bool(conv))
+        rec["time"].append(dt)
+        for key in (*metrics, "decay"):
+            mrec.setdefault(key, []).append(record[key])
+        if every and (i % every == 0 or i == steps - 1):
+            extra = " ".join(f"{key}={record[key]:.3e}" for key in metrics)
+            print(f"step {i:5d}  loss={loss_f:.4e}  {extra}  it={int(iters)}  {dt * 1e3:.0f} ms", flush=True)
+        if callback is not None and callback(i, record):
+            stopped = "callback"
+            break
+        if tol is not None and tol_metric in record and record[tol_metric] <= tol:
+            stopped = "tol"
+            break
+        if loss_f < best:
+            best, since_best = loss_f, 0
+        else:
+            since_best += 1
+            if patience is not None and since_best >= patience:
+                stopped = "patience"
+                break
+    times = np.asarray(rec["time"])
+    compile_time = float(max(times[0] - np.median(times[1:]), 0.0)) if times.size > 1 else 0.0
+    history = OptimizeHistory(
+        step=np.arange(done), loss=np.asarray(rec["loss"]), metrics={k_: np.asarray(x) for k_, x in mrec.items()},
+        solver_iterations=np.asarray(rec["iters"]), converged=np.asarray(rec["conv"], bool), time=times,
+    )
+    return OptimizeResult(mesh.replace(vertices=v), evals_last, history, stopped, compile_time)
+
+
+class IsoWeights(NamedTuple):
+    """Weights of the isospectralisation objective. ``spectral`` multiplies :func:`eigenvalue_loss`; the
+    smoothness, volume/area and displacement terms are scaled by the cosine decay (Cosmo et al.); the barriers
+    are not (they must hold to the end)."""
+
+    spectral: float = 1e3
+    smoothness: float = 1e-2  # laplacian_smoothness of the displacement (initial mesh's C, M)
+    bilaplacian: float = 0.0
+    volume: float = 0.1  # closed surfaces: volume_change; otherwise area_change
+    l2: float = 0.0
+    flip: float = 10.0
+    quality: float = 0.1
+
+
+def isospectralize(
+    mesh: Mesh,
+    target_evals: Any,
+    k: int = 20,
+    steps: int = 300,
+    *,
+    lr: float | None = None,
+    weights: IsoWeights | None = None,
+    relative: bool = True,
+    weighting: Any = "inverse_index",
+    mass: str = "lumped",
+    preserve: str | None = None,
+    flip_threshold: float = 0.1,
+    quality_fraction: float = 0.2,
+    spectrum_fn: Callable[[Array], Array] | None = None,
+    **kwargs: Any,
+) -> OptimizeResult:
+    r"""Deform ``mesh`` so that its first ``k`` non-zero eigenvalues match ``target_evals`` (Cosmo et al. 2019).
+
+    Objective (per step ``t`` with decay ``c_t`` from 1 to ``decay_target``):
+    ``w_s eigenvalue_loss(lambda_{1..k}, mu_{1..k}) + c_t (w_smooth ||M^{-1/2} C0 d||^2 / n
+    + w_bilap bilaplacian(d) + w_vol volume_or_area_change + w_l2 l2(d)) + w_flip flip_barrier
+    + w_q quality_barrier``, ``d = v - v0``.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Initial shape (connected; closed for the volume term).
+    target_evals : array
+        Target spectrum *including* the zero eigenvalue (``target[0] ~ 0``); ``target[1:k+1]`` is used. It must
+        be computed with the same mass type (``evals.txt`` of the isospectralisation data: lumped mass).
+    k : int
+        Number of non-zero eigenvalues to match.
+    steps : int
+        Adam steps.
+    lr : float, optional
+        Default ``0.04 *`` mean edge length (Adam moves each coordinate by about ``lr`` per step, so the step is
+        kept small relative to the triangles: finer meshes take smaller steps and do not fold).
+    weights : IsoWeights, optional
+        Default ``IsoWeights()``.
+    relative, weighting
+        See :func:`eigenvalue_loss`; the relative form makes the default weights scale-free.
+    preserve : {"volume", "area", None}, optional
+        What the volume term preserves; default volume for closed surfaces, area otherwise (planar meshes).
+    flip_threshold : float
+        See :func:`flip_barrier`.
+    quality_fraction : float
+        Faces are pushed back when their quality falls below this fraction of their initial quality.
+    spectrum_fn : callable, optional
+        ``vertices -> evals (k + 1,)`` replacing the built-in eigensolve (e.g. a dense ``eigh`` differentiated
+        by autodiff, the baseline of ``benchmarks/bench_optimize.py``); the same objective otherwise.
+    **kwargs
+        :func:`optimize_shape` options (``method``, ``verbose``, ``callback``, ``tol``, ``patience``, ...);
+        ``tol`` defaults to stopping on ``eig_error``.
+
+    Returns
+    -------
+    OptimizeResult
+        ``history.metrics["eig_error"]``: mean relative error of the ``k`` eigenvalues at each step.
+    """
+    target = jnp.asarray(target_evals, mesh.vertices.dtype)
+    if target.shape[0] < k + 1:
+        raise ValueError(f"target_evals has {target.shape[0]} values; need k + 1 = {k + 1} (zero included)")
+    mu = target[1 : k + 1]
+    faces = jnp.asarray(mesh.faces)
+    v0 = mesh.vertices
+    C0, M0 = laplacian(mesh, mass="lumped")
+    closed = not mesh.has_boundary
+    preserve = ("volume" if closed else "area") if preserve is None else preserve
+    if preserve == "volume":
+        ref = signed_volume(v0, faces)
+        keep = lambda v: volume_change(v, faces, ref)
+    elif preserve == "area":
+        ref = jnp.sum(mesh.face_areas)
+        keep = lambda v: area_change(v, faces, ref)
+    else:
+        raise ValueError(f"preserve must be 'volume' or 'area'; got {preserve!r}")
+    q_thr = quality_fraction * triangle_quality(v0, faces)
+    edges = np.asarray(v0)[mesh.edges]
+    mean_edge = float(np.mean(np.linalg.norm(edges[:, 0] - edges[:, 1], axis=1)))
+    lr = 0.04 * mean_edge if lr is None else lr  # Adam moves a coordinate by ~lr per step: relative to the edges
+    w = IsoWeights() if weights is None else weights
+
+    def loss_fn(v, evals, evecs, decay):
+        if spectrum_fn is not None:
+            evals = spectrum_fn(v)
+        d = v - v0
+        spectral = eigenvalue_loss(evals[1:], mu, weighting=weighting, relative=relative)
+        smooth = laplacian_smoothness(d, C0, M0)  # scale-free: M^{-1/2} C d is dimensionless
+        bil = bilaplacian_smoothness(d, C0, M0) if w.bilaplacian else jnp.zeros((), v.dtype)
+        vol = keep(v)
+        l2 = l2_displacement(d, M0.diag) / mean_edge**2 if w.l2 else jnp.zeros((), v.dtype)
+        flip = flip_barrier(v, faces, v0, flip_threshold)
+        qual = quality_barrier(v, faces, q_thr)
+        total = (w.spectral * spectral + decay * (w.smoothness * smooth + w.bilaplacian * bil + w.volume * vol
+                                                  + w.l2 * l2) + w.flip * flip + w.quality * qual)
+        metrics = {"spectral": spectral, "eig_error": eigenvalue_error(evals[1:], mu), "smoothness": smooth,
+                   "volume": vol, "flip": flip, "quality": qual}
+        return total, metrics
+
+    kwargs.setdefault("tol_metric", "eig_error")
+    return optimize_shape(mesh, loss_fn, steps, k=None if spectrum_fn is not None else k, lr=lr, mass=mass,
+                          **kwargs)

@@ -1,0 +1,152 @@
+"""Shape optimisation: gradients of every loss and regulariser against central differences (float64), Adam, the
+isospectral driver on a small mesh, and the round_cuber data (lumped mass, zero eigenvalue first)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxspectral as js
+from jaxspectral import _optimize as jo
+
+
+def _central_check(f, x, n_dirs=2, h=1e-6, rtol=1e-5, seed=0):
+    g = jax.grad(f)(x)
+    rng = np.random.default_rng(seed)
+    for _ in range(n_dirs):
+        d = jnp.asarray(rng.standard_normal(x.shape))
+        fd = (f(x + h * d) - f(x - h * d)) / (2 * h)
+        an = jnp.sum(g * d)
+        assert abs(float(fd - an)) <= rtol * max(abs(float(an)), abs(float(fd))) + 1e-10, (float(fd), float(an))
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    m = js.shapes.icosphere(1)
+    rng = np.random.default_rng(1)
+    v = np.asarray(m.vertices) * (1 + 0.05 * rng.standard_normal((m.n_vertices, 1)))
+    return js.Mesh(v, m.faces)
+
+
+def test_spectral_losses_gradients(sphere):
+    k = 8
+    target = js.spectrum(js.shapes.icosphere(1), k + 1, method="dense")[0]
+    times = jnp.geomspace(0.05, 1.0, 4)
+    energies, sigma = js.wks_energies(target, 5)
+
+    def eig(v):
+        return js.spectrum(sphere.replace(vertices=v), k + 1, method="dense", vjp="exact")
+
+    w0, U0 = eig(sphere.vertices * 1.02)
+    C0, M0 = js.laplacian(sphere)
+    h_t = js.hks(w0, U0, times)
+    w_t = js.wks(w0, U0, energies, sigma)
+    losses = {
+        "abs": lambda v: jo.eigenvalue_loss(eig(v)[0][1:], target[1:], relative=False),
+        "rel": lambda v: jo.eigenvalue_loss(eig(v)[0][1:], target[1:], relative=True),
+        "flat": lambda v: jo.eigenvalue_loss(eig(v)[0][1:], target[1:], weighting="none"),
+        "error": lambda v: jo.eigenvalue_error(eig(v)[0][1:], target[1:]),
+        "hks": lambda v: jo.hks_loss(*eig(v), h_t, times, M0.diag),
+        "wks": lambda v: jo.wks_loss(*eig(v), w_t, energies, sigma, M0.diag),
+    }
+    for name, f in losses.items():
+        _central_check(f, sphere.vertices, rtol=1e-4 if name in ("hks", "wks") else 1e-5, seed=hash(name) % 100)
+
+
+def test_regulariser_gradients(sphere):
+    v0 = sphere.vertices
+    faces = jnp.asarray(sphere.faces)
+    C0, M0 = js.laplacian(sphere)
+    rng = np.random.default_rng(2)
+    v = v0 + 0.02 * jnp.asarray(rng.standard_normal(v0.shape))
+    regs = {
+        "smooth": lambda x: jo.laplacian_smoothness(x - v0, C0),
+        "smooth_m": lambda x: jo.laplacian_smoothness(x - v0, C0, M0),
+        "bilap": lambda x: jo.bilaplacian_smoothness(x - v0, C0, M0),
+        "l2": lambda x: jo.l2_displacement(x - v0, M0.diag),
+        "volume": lambda x: jo.volume_change(x, faces, 4.0),
+        "area": lambda x: jo.area_change(x, faces, 12.0),
+        # thresholds chosen so that some faces are inside the penalised range
+        "flip": lambda x: jo.flip_barrier(x, faces, v0, threshold=1.02),
+        "quality": lambda x: jo.quality_barrier(x, faces, threshold=0.97),
+    }
+    for name, f in regs.items():
+        assert float(f(v)) > 0, name
+        _central_check(f, v, seed=len(name))
+
+
+def test_regulariser_values(sphere):
+    faces = sphere.faces
+    v0 = sphere.vertices
+    # volume of a (finely tessellated) unit sphere, flips and quality
+    fine = js.shapes.icosphere(4)
+    assert abs(float(jo.signed_volume(fine.vertices, fine.faces)) - 4 / 3 * np.pi) < 0.02
+    assert float(jo.flip_barrier(v0, faces, v0)) == 0.0
+    mirrored = v0 * jnp.array([[-1.0, 1.0, 1.0]])
+    assert float(jo.flip_barrier(mirrored, faces, v0)) > 0.5
+    q = jo.mesh_quality(mirrored, faces, v0)
+    assert q["n_flipped"] > 0 and q["n_degenerate"] == 0
+    assert jo.mesh_quality(v0, faces, v0)["n_flipped"] == 0
+    assert float(jnp.max(jo.triangle_quality(jnp.array([[0.0, 0, 0], [1, 0, 0], [0.5, 3**0.5 / 2, 0]]),
+                                             np.array([[0, 1, 2]])))) == pytest.approx(1.0)
+    d = jnp.ones_like(v0)  # a translation is perfectly smooth
+    C0, M0 = js.laplacian(sphere)
+    assert float(jo.laplacian_smoothness(d, C0, M0)) < 1e-20
+    assert float(jo.cosine_decay(0, 100, 0.05)) == pytest.approx(1.0)
+    assert float(jo.cosine_decay(50, 100, 0.05)) == pytest.approx(0.05)
+    assert float(jo.cosine_decay(90, 100, 0.05)) == pytest.approx(0.05)
+
+
+def test_adam_minimises_quadratic():
+    x = jnp.array([3.0, -2.0])
+    state = jo.adam_init(x)
+    for _ in range(300):
+        upd, state = jo.adam_update(2 * x, state, 0.05)
+        x = x + upd
+    assert float(jnp.max(jnp.abs(x))) < 0.05
+
+
+@pytest.mark.parametrize(
+    "method", ["shift_invert", pytest.param("lobpcg", marks=pytest.mark.slow)]
+)  # dense: the planar test
+def test_isospectralize_reduces_loss(method):
+    src = js.shapes.icosphere(2)
+    target_mesh = src.replace(vertices=src.vertices * jnp.array([[1.15, 1.0, 0.9]]))
+    target = js.spectrum(target_mesh, 11, method="dense")[0]
+    seen = []
+    res = jo.isospectralize(src, target, 10, 25, method=method, callback=lambda i, r: seen.append(r["loss"]))
+    err = res.history.metrics["eig_error"]
+    assert res.history.loss.shape == (25,) == err.shape and len(seen) == 25
+    assert err[-1] < 0.5 * err[0]
+    assert res.history.converged.all()
+    q = jo.mesh_quality(res.mesh.vertices, src.faces, src.vertices)
+    assert q["n_flipped"] == 0 and q["n_degenerate"] == 0
+    if method == "lobpcg":
+        assert res.history.solver_iterations[1:].mean() < res.history.solver_iterations[0] + 1
+
+
+def test_planar_mesh_stays_planar_and_early_stop():
+    sq = js.shapes.square(8)
+    target = js.spectrum(sq.replace(vertices=sq.vertices * jnp.array([[1.2, 0.85, 1.0]])), 7, method="dense")[0]
+    res = jo.isospectralize(sq, target, 6, 150, method="dense", tol=0.02)
+    assert res.stopped == "tol" and res.history.metrics["eig_error"][-1] <= 0.02
+    assert float(jnp.max(jnp.abs(res.mesh.vertices[:, 2]))) == 0.0
+    assert jo.mesh_quality(res.mesh.vertices, sq.faces, sq.vertices)["n_flipped"] == 0
+
+
+def test_round_cuber_data_convention(shared_data):
+    """evals.txt starts with the zero eigenvalue and uses the lumped (barycentric) mass on unit-area meshes."""
+    d = shared_data / "isospectralization"
+    for name in ("round_cuber_1000", "round_cuber_out_1000"):
+        v = np.loadtxt(d / name / "mesh.vert")
+        f = np.loadtxt(d / name / "mesh.triv").astype(np.int64) - 1  # 1-based
+        ref = np.loadtxt(d / name / "evals.txt")
+        mesh = js.Mesh(v, f)
+        assert abs(float(mesh.total_area) - 1.0) < 1e-5
+        w = np.asarray(js.spectrum(mesh, 21, mass="lumped", method="shift_invert")[0])
+        assert abs(ref[0]) < 1e-9
+        assert np.max(np.abs(w[1:] / ref[1:21] - 1)) < 1e-4  # evals.txt has 5 significant digits
+        wv = np.asarray(js.spectrum(mesh, 21, mass="voronoi", method="shift_invert")[0])
+        assert np.mean(np.abs(wv[1:] / ref[1:21] - 1)) > 1e-3  # not the voronoi mass
