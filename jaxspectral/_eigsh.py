@@ -48,7 +48,7 @@ class EigshInfo(NamedTuple):
         Relative residuals ``||C phi - lambda M phi||_2 / ((|lambda| + shift) ||M phi||_2)``, see
         :func:`relative_residuals`.
     converged : (k,) bool
-        ``residuals <= tol`` for the iterative methods; finite residuals for the dense (direct) method.
+        ``residuals <= tol`` for LOBPCG; finite residuals for dense and shift-invert (run to machine precision).
     """
 
     iterations: Int[Array, ""]
@@ -355,8 +355,10 @@ def eigsh(
         vjp_prec, aux = _apply_preconditioner, preconditioner
     evecs = _fix_signs(evecs)
     residuals = relative_residuals(Cs, Ms, evals, evecs, shift)
-    # a direct method is backward stable but not iterated to ``tol``: it only fails on non-finite output
-    converged = jnp.isfinite(residuals) if chosen == "dense" else residuals <= tol
+    # dense eigh and ARPACK shift-invert (run to machine precision, raising itself if it does not converge) are
+    # not iterated to ``tol``: their residual floor grows with n (1.1e-9 at 115k vertices), so only non-finite
+    # output counts as failure; ``info.residuals`` reports the attained accuracy
+    converged = jnp.isfinite(residuals) if chosen in ("dense", "shift_invert") else residuals <= tol
     if throw:
         evals = eqx.error_if(
             evals, ~jnp.all(converged),
