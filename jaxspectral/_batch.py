@@ -168,8 +168,7 @@ def sharded_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", me
     fn = jax.jit(jax.shard_map(local, mesh=dmesh, in_specs=spec, out_specs=spec, check_vma=False))
     out = fn(vertices)
     if pad:
-        # drop the padding without a cross-device program (an eager gather on the sharded result compiles an
-        # all-gather, which was seen to stall the multi-device CPU runtime): assemble the shards on the host
+        # drop the padding without compiling a cross-device gather: assemble the shards on the host
         out = jax.tree_util.tree_map(lambda x: jnp.asarray(_host_concat(x)[:B]), out)
     return out
 
