@@ -7,8 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import nbformat
-from nbformat.v4 import new_code_cell, new_markdown_cell, new_notebook
+from nbformat.v4 import new_code_cell, new_markdown_cell
 
 HERE = Path(__file__).parent
 
@@ -122,11 +121,10 @@ jsp.plot_mesh(res_big.mesh, disp_b, fig.add_subplot(1, 2, 2, projection="3d"), v
 ]
 
 
-def write(name: str, cells) -> None:
-    nb = new_notebook(cells=cells)
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
-    nbformat.write(nb, HERE / name)
-
-
 if __name__ == "__main__":
+    import sys
+
+    sys.path.insert(0, str(HERE))
+    from _build import write  # one writer for every notebook (kernelspec, outputs stripped)
+
     write("shape_optimisation.ipynb", CELLS)
