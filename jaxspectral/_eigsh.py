@@ -17,6 +17,7 @@ import scipy.sparse.linalg
 from jaxtyping import Array, Bool, Float, Int
 
 from ._eigvjp import attach_vjp
+from ._factor import factorize_spd
 from ._mesh import Mesh
 from ._operators import MassType, laplacian
 from ._sparse import SparsityPattern, SymmetricSparse
@@ -129,10 +130,11 @@ def _scipy_eigsh(cp, mp, k, sigma, cd, co, md, mo):
     Cs = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
     Ms = _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
     v0 = np.ones(cp.n) + np.linspace(0.0, 1.0, cp.n)  # deterministic start vector
-    # SciPy's own shift-invert factorisation (SuperLU, COLAMD ordering). The symmetric minimum-degree ordering has
-    # ~20-40% less fill on meshes, but measured 15% faster at cat k = 128 and 30% slower at 16k vertices k = 31
-    # (slower triangular solves), so the default stays
-    w, U = scipy.sparse.linalg.eigsh(Cs.tocsc(), k=k, M=Ms.tocsc(), sigma=sigma, which="LM", v0=v0)
+    opinv = None
+    if sigma < 0:  # C - sigma M is positive definite: a Cholesky factor (CHOLMOD when installed) beats SciPy's LU
+        # (SuperLU with COLAMD), whose single-vector solves are ~2-3x slower on mesh Laplacians
+        opinv = factorize_spd(Cs - sigma * Ms).as_linear_operator()
+    w, U = scipy.sparse.linalg.eigsh(Cs.tocsc(), k=k, M=Ms.tocsc(), sigma=sigma, which="LM", v0=v0, OPinv=opinv)
     order = np.argsort(w)
     return w[order].astype(cd.dtype), U[:, order].astype(cd.dtype)
 
@@ -146,7 +148,7 @@ def _shift_invert(C: SymmetricSparse, M: SymmetricSparse, k: int, sigma: float) 
 
 
 class _FactorCache:
-    """Host LU factors of ``C + shift M`` keyed by a digest of the values (a few reused across a backward pass)."""
+    """Host factors of ``C + shift M`` keyed by a digest of the values (a few reused across a backward pass)."""
 
     def __init__(self, size: int = 4):
         self.size = size
@@ -161,7 +163,7 @@ class _FactorCache:
         if lu is None:
             A = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
             A = A + float(shift) * _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
-            lu = scipy.sparse.linalg.splu(A.tocsc())
+            lu = factorize_spd(A)
             self.store[key] = lu
             while len(self.store) > self.size:
                 self.store.popitem(last=False)

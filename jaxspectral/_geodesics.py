@@ -11,6 +11,7 @@ import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.sparse.linalg
 
+from ._factor import factorize_spd
 from ._geometry import _safe_normalize
 from ._mesh import Mesh
 from ._operators import face_gradient, laplacian, vertex_divergence
@@ -42,8 +43,8 @@ def geodesic_distances(
     times the squared mean edge length: Crane et al. suggest factor 1; we measured 3 to be more accurate
     (unit icosphere(4): mean error 0.0100 vs 0.0128 rad) and closer to pyFM's heat geodesics on the cat (2.5% vs
     4.9% mean difference), so 3 is the default. The two sparse factorisations are computed once on the host
-    (SciPy SuperLU) and applied to blocks of ``block`` sources. ``"dijkstra"``: exact shortest paths along mesh
-    edges (an upper bound of the geodesic distance).
+    (CHOLMOD when installed, else SciPy SuperLU) and applied to blocks of ``block`` sources. ``"dijkstra"``:
+    exact shortest paths along mesh edges (an upper bound of the geodesic distance).
     """
     sources = np.atleast_1d(np.asarray(sources, dtype=np.int64))
     n = mesh.n_vertices
@@ -62,9 +63,9 @@ def geodesic_distances(
     # host factorisations in float64 whatever the working precision (without x64 the operators are float32)
     Cs, Ms = C.to_scipy().astype(np.float64).tocsc(), M.to_scipy().astype(np.float64).tocsc()
     t = t_factor * float(np.mean(lengths) ** 2) if t is None else float(t)
-    heat = scipy.sparse.linalg.splu((Ms + t * Cs).tocsc())
+    heat = factorize_spd(Ms + t * Cs)
     # the Poisson system is singular (constants): a tiny mass shift makes it definite without moving phi
-    poisson = scipy.sparse.linalg.splu((Cs + 1e-10 * Cs.diagonal().mean() / Ms.diagonal().mean() * Ms).tocsc())
+    poisson = factorize_spd(Cs + 1e-10 * Cs.diagonal().mean() / Ms.diagonal().mean() * Ms)
     out = np.empty((sources.size, n))
     mdiag = Ms.diagonal()
     for start in range(0, sources.size, block):

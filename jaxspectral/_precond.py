@@ -8,9 +8,9 @@ triangular solve per LOBPCG iteration, never one per column).
 - :class:`AMGPreconditioner`: one smoothed-aggregation V-cycle (hierarchy built once with pyamg on the host,
   stored as JAX arrays; Chebyshev smoothing, dense Cholesky on the coarsest level). Runs entirely in JAX, so it
   runs on GPU and under ``vmap``.
-- :class:`FactorizedPreconditioner`: a sparse LU (SuperLU, symmetric mode) of ``C + sigma M`` on the host, applied
-  through :func:`jax.pure_callback`. The fastest choice on CPU; on an accelerator each application is a host
-  round trip.
+- :class:`FactorizedPreconditioner`: a sparse Cholesky (CHOLMOD) or LU (SuperLU) factor of ``C + sigma M`` on the
+  host, applied through :func:`jax.pure_callback`. The fastest choice on CPU; on an accelerator each application
+  is a host round trip.
 
 ``sigma`` defaults to ``0.01 * 4 pi / area`` (1% of Weyl's estimate of the first non-zero eigenvalue), the
 default shift of :func:`~jaxspectral._lobpcg.lobpcg`.
@@ -38,6 +38,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 from jaxtyping import Array, Float, Int
 
+from ._factor import factorize_spd
 from ._sparse import SymmetricSparse
 
 __all__ = [
@@ -376,9 +377,9 @@ class FactorizedPreconditioner(eqx.Module):
 
     Notes
     -----
-    SciPy's SuperLU in symmetric mode with a minimum-degree ordering of ``A + A^T`` (2-3x less fill and faster
-    block solves than the default COLAMD on mesh Laplacians). scikit-sparse (CHOLMOD) is used instead when it is
-    importable. The factor is freed when the object returned by :meth:`build` is garbage collected; copies made by
+    A supernodal Cholesky factor (CHOLMOD, from the ``cholespy`` wheel) when installed, else SciPy's SuperLU in
+    symmetric mode with a minimum-degree ordering of ``A + A^T`` (``jaxspectral._factor.factorize_spd``).
+    The factor is freed when the object returned by :meth:`build` is garbage collected; copies made by
     ``jit`` flattening share its key but do not keep it alive. Applying it inside ``jit`` is a host callback
     (``jax.pure_callback``, ``vmap_method="broadcast_all"``): one round trip per LOBPCG iteration, fast on CPU, a
     synchronisation point on accelerators. Not differentiable (a preconditioner needs no derivative).
@@ -413,20 +414,5 @@ class FactorizedPreconditioner(eqx.Module):
         return jax.pure_callback(_solve_host, out, self.handle, r, vmap_method="broadcast_all")
 
 
-class _CholmodFactor:
-    def __init__(self, factor):
-        self._f = factor
-
-    def solve(self, r: np.ndarray) -> np.ndarray:
-        return self._f(r)
-
-
 def _factorize(a: scipy.sparse.spmatrix):
-    try:  # pragma: no cover - optional dependency, absent here
-        from sksparse.cholmod import cholesky
-
-        return _CholmodFactor(cholesky(scipy.sparse.csc_matrix(a)))
-    except ImportError:
-        pass
-    return scipy.sparse.linalg.splu(scipy.sparse.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                                    options={"SymmetricMode": True})
+    return factorize_spd(a)
