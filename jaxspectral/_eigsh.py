@@ -50,11 +50,17 @@ class EigshInfo(NamedTuple):
         :func:`relative_residuals`.
     converged : (k,) bool
         ``residuals <= tol`` for LOBPCG; finite residuals for dense and shift-invert (run to machine precision).
+    block : (n, b) float
+        LOBPCG: all ``b = k + guard`` final Ritz vectors (M-orthonormal, guard columns included), the best warm
+        start ``x0`` for a nearby problem (cat, k = 100, after a 1e-4-diagonal perturbation: 14 iterations from
+        the block against 16 from the k eigenvectors padded with random columns and 20 cold). Dense and
+        shift-invert: the eigenvectors (n, k). No derivative flows through it.
     """
 
     iterations: Int[Array, ""]
     residuals: Float[Array, " k"]
     converged: Bool[Array, " k"]
+    block: Float[Array, "n b"]
 
 
 def default_shift(M: SymmetricSparse, C: SymmetricSparse | None = None) -> Array:
@@ -346,6 +352,7 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
     Cs, Ms = jax.lax.stop_gradient(C), jax.lax.stop_gradient(M)
     shift = default_shift(Ms, Cs)
     iterations = jnp.asarray(0)
+    block = None
     if chosen == "dense":
         w_all, U_all = _dense_full(Cs, Ms)
         evals, evecs = w_all[:k], U_all[:, :k]
@@ -367,9 +374,10 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
             x0 = jnp.concatenate([jnp.asarray(x0, dtype), extra], axis=1)
         res = lobpcg(Cs, Ms, jax.lax.stop_gradient(jnp.asarray(x0, dtype)), k, preconditioner=preconditioner,
                      shift=shift, tol=tol, maxiter=maxiter)
-        evals, evecs, iterations = res.eigenvalues, res.eigenvectors, res.iterations
+        evals, evecs, iterations, block = res.eigenvalues, res.eigenvectors, res.iterations, res.block
         vjp_prec, aux = _apply_preconditioner, preconditioner
     evecs = _fix_signs(evecs)
+    block = jax.lax.stop_gradient(evecs if block is None else block)
     residuals = relative_residuals(Cs, Ms, evals, evecs, shift)
     # dense eigh and ARPACK shift-invert (run to machine precision, raising itself if it does not converge) are
     # not iterated to ``tol``: their residual floor grows with n (1.1e-9 at 115k vertices), so only non-finite
@@ -383,7 +391,7 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
         )
     evals, evecs = attach_vjp(C, M, evals, evecs, mode=vjp, gap=gap, preconditioner=vjp_prec, aux=aux)
     if return_info:
-        return evals, evecs, EigshInfo(iterations, residuals, converged)
+        return evals, evecs, EigshInfo(iterations, residuals, converged, block)
     return evals, evecs
 
 

@@ -26,7 +26,8 @@ optax's. A pure ``(grads, state) -> (updates, state)`` function composes with ``
 
 Eigensolver. Each step solves for the ``k + 1`` smallest pairs (the zero eigenvalue included; ``k`` pairs under
 the Dirichlet condition, which has none) with :func:`jaxspectral.eigsh`. ``method="lobpcg"`` (``"auto"`` above
-:data:`AUTO_LOBPCG_N` vertices) warm-starts from the previous step's eigenvectors (``x0=``) and uses a host
+:data:`AUTO_LOBPCG_N` vertices) warm-starts from the previous step's whole LOBPCG block (``x0=``: eigenvectors
+and guard columns, :attr:`jaxspectral.EigshInfo.block`) and uses a host
 factorisation of ``C + s M`` as preconditioner, refactorised every ``precond_every`` steps outside ``jit`` (the
 factor handle is a traced leaf: no recompilation). ``"shift_invert"`` and ``"dense"`` are cold solves.
 Eigenvalue-only losses use ``vjp="truncated"``, which is exact for eigenvalue gradients.
@@ -407,7 +408,8 @@ def optimize_shape(
     precond_every : int
         LOBPCG: refactorise the preconditioner ``C + s M`` (host) every this many steps.
     warm_start : bool
-        LOBPCG: start from the previous step's eigenvectors (else from the same random block every step).
+        LOBPCG: start from the previous step's block, eigenvectors and guard columns (else from the same random
+        block every step).
     free : (n, 3) bool, optional
         Coordinates allowed to move. Default: all, except ``z`` for a planar mesh (all ``z == 0``).
     fixed : (n,) bool or int indices, optional
@@ -474,7 +476,8 @@ def optimize_shape(
         if use_lobpcg:
             kw.update(x0=x0, preconditioner=precond, guard=guard, maxiter=maxiter)
         evals, evecs, info = eigsh(C, M, n_eig, method, **kw)
-        new_x0 = jax.lax.stop_gradient(evecs) if use_lobpcg else x0  # on the unknowns (interior for Dirichlet)
+        # the whole final block (guard columns included) on the unknowns (interior for Dirichlet)
+        new_x0 = info.block if use_lobpcg else x0
         if interior is not None:
             evecs = lift_interior(evecs, interior, n)
         loss, metrics = loss_fn(v, evals, evecs, decay)
@@ -495,7 +498,7 @@ def optimize_shape(
     x0_cold = None
     precond = None
     if use_lobpcg:
-        x0_cold = jax.random.normal(jax.random.key(0), (n_sol, n_eig), dtype)
+        x0_cold = jax.random.normal(jax.random.key(0), (n_sol, min(n_eig + int(guard), n_sol)), dtype)
         x0 = x0_cold
     v = v0
     state = adam_init(v)

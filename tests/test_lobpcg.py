@@ -131,6 +131,27 @@ def test_warm_start_needs_fewer_iterations():
     np.testing.assert_allclose(np.asarray(warm.eigenvalues[1:]), np.asarray(cold.eigenvalues[1:]), rtol=1e-9)
 
 
+def test_eigsh_info_block_is_the_warm_start():
+    mesh = js.shapes.icosphere(4)  # 2562 vertices: above the dense limit
+    C, M = js.laplacian(mesh)
+    v = np.asarray(mesh.vertices)
+    C2, M2 = js.laplacian(mesh.replace(jnp.asarray(v + 1e-4 * np.random.default_rng(2).standard_normal(v.shape))))
+    k, guard = 16, 8
+    kw = dict(method="lobpcg", guard=guard, return_info=True)
+    _, U_near, near = js.eigsh(C2, M2, k, **kw)
+    assert near.block.shape == (C.shape[0], k + guard)
+    gram = np.asarray(near.block.T @ (M2 @ near.block))
+    np.testing.assert_allclose(gram, np.eye(k + guard), atol=1e-10)
+    _, _, cold = js.eigsh(C, M, k, **kw)
+    _, _, padded = js.eigsh(C, M, k, x0=U_near, **kw)
+    w, _, warm = js.eigsh(C, M, k, x0=near.block, **kw)
+    assert int(warm.iterations) < int(padded.iterations) <= int(cold.iterations)
+    np.testing.assert_allclose(np.asarray(w), np.asarray(js.eigsh(C, M, k, method="shift_invert")[0]), rtol=1e-9,
+                               atol=1e-10)
+    _, U_si, si = js.eigsh(C, M, k, method="shift_invert", return_info=True)
+    np.testing.assert_array_equal(np.asarray(si.block), np.asarray(U_si))
+
+
 def test_non_convergence_is_reported(sphere3):
     C, M = sphere3
     res = _solve(C, M, 16, maxiter=2)
