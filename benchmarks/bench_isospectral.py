@@ -25,6 +25,8 @@ Entries, each a full value + gradient at the same vertex positions:
   FactorizedPreconditioner.build(C, M)`` of the current mesh (built inside the timing) and the default random
   start, ``value_and_grad`` jitted with ``P`` as an argument;
 * ``ours_lobpcg_warm`` (and ``_trunc``): the same with ``x0 =`` the previous step's eigenvectors.
+* ``ours_lobpcg_warm_block``: ``x0 =`` the previous step's whole LOBPCG block (``EigshInfo.block``: eigenvectors
+  and guard columns), what ``optimize_shape`` passes.
 
 An optimisation is simulated: ``--steps`` gradient-descent steps from the source (each moves the vertex with the
 largest gradient by ``1e-3`` of the bounding-box diagonal), computed once with the reference. Every entry then
@@ -164,9 +166,16 @@ def bench_size(label, V, F, Vt, target_file, k, steps, dense_max_n, args) -> dic
         C, M = lap(v)
         w, U = sla.eigsh(C.to_scipy().tocsc(), kk, M=M.to_scipy().tocsc(), sigma=SIGMA)
         prev_vecs.append(jnp.asarray(U[:, np.argsort(w)]))
+    prev_blocks = {}  # LOBPCG's whole final block of every iterate (guard columns included), filled on demand
+
+    def prev_block(i):
+        if i not in prev_blocks:
+            C, M = lap(iterates[i])
+            prev_blocks[i] = js.eigsh(C, M, kk, method="lobpcg", return_info=True)[2].block
+        return prev_blocks[i]
 
     # -- ours --------------------------------------------------------------------------------------------------------
-    def make_ours(method, vjp, warm=False):
+    def make_ours(method, vjp, warm=False, block=False):
         def loss(v, P, x0):
             kw = {} if method != "lobpcg" else {"preconditioner": P, "x0": x0}
             e, phi = js.spectrum(mesh.replace(vertices=v), kk, method=method, vjp=vjp, **kw)
@@ -180,7 +189,7 @@ def bench_size(label, V, F, Vt, target_file, k, steps, dense_max_n, args) -> dic
             if method == "lobpcg":
                 C, M = lap(v)
                 P = FactorizedPreconditioner.build(C, M)
-            x0 = prev_vecs[i] if warm else None
+            x0 = (prev_block(i) if block else prev_vecs[i]) if warm else None
             (val, _), g = vg(v, P, x0)
             return jax.block_until_ready((val, g))
 
@@ -200,6 +209,7 @@ def bench_size(label, V, F, Vt, target_file, k, steps, dense_max_n, args) -> dic
         "ours_lobpcg": make_ours("lobpcg", "exact"),
         "ours_lobpcg_warm": make_ours("lobpcg", "exact", warm=True),
         "ours_lobpcg_warm_trunc": make_ours("lobpcg", "truncated", warm=True),
+        "ours_lobpcg_warm_block": make_ours("lobpcg", "exact", warm=True, block=True),
     }
     if n <= dense_max_n:
         entries = {"dense_autodiff": lambda i: jax.block_until_ready(dense_vg(pts[i])), **entries}
@@ -208,6 +218,9 @@ def bench_size(label, V, F, Vt, target_file, k, steps, dense_max_n, args) -> dic
                                             "13.7 GiB at 16k")
     if args.methods:
         entries = {k_: f for k_, f in entries.items() if k_ in args.methods or k_ == "reference"}
+    if "ours_lobpcg_warm_block" in entries:
+        for i in range(len(pts)):  # outside the timing
+            jax.block_until_ready(prev_block(i))
 
     # library check: value_and_grad through the default LOBPCG preconditioner (built inside eigsh)
     if args.quick:
@@ -246,6 +259,9 @@ def bench_size(label, V, F, Vt, target_file, k, steps, dense_max_n, args) -> dic
     out["ratios_vs_reference"] = {m: tm["median_s"] / ref_med for m, tm in timings.items() if m != "reference"}
     if "ours_lobpcg" in timings and "ours_lobpcg_warm" in timings:
         out["warm_speedup_over_cold"] = timings["ours_lobpcg"]["median_s"] / timings["ours_lobpcg_warm"]["median_s"]
+    if "ours_lobpcg" in timings and "ours_lobpcg_warm_block" in timings:
+        out["warm_block_speedup_over_cold"] = (timings["ours_lobpcg"]["median_s"]
+                                               / timings["ours_lobpcg_warm_block"]["median_s"])
     gref = grads["reference"]
     out["grad_rel_diff_vs_reference"] = {m: float(np.linalg.norm(g - gref) / np.linalg.norm(gref))
                                          for m, g in grads.items() if m != "reference"}
@@ -278,7 +294,7 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 
 SHORT = {"dense_autodiff": "dense autodiff", "reference": "SciPy+analytic", "ours_si": "ours SI",
          "ours_si_trunc": "ours SI trunc", "ours_lobpcg": "LOBPCG cold", "ours_lobpcg_warm": "LOBPCG warm",
-         "ours_lobpcg_warm_trunc": "LOBPCG warm trunc"}
+         "ours_lobpcg_warm_trunc": "LOBPCG warm trunc", "ours_lobpcg_warm_block": "LOBPCG warm block"}
 
 
 def tables(results: list[dict]) -> str:
@@ -289,9 +305,10 @@ def tables(results: list[dict]) -> str:
     t1 = _table(["mesh", "n"] + [SHORT[m] for m in names], [key(r) + [cellt(r, m, "median_s") for m in names]
                                                             for r in results])
     rn = [m for m in names if m != "reference"]
-    t2 = _table(["mesh", "n"] + [SHORT[m] for m in rn] + ["warm/cold"],
+    sp = lambda r, f: f"{r[f]:.2f}" if f in r else "-"
+    t2 = _table(["mesh", "n"] + [SHORT[m] for m in rn] + ["cold/warm", "cold/warm block"],
                 [key(r) + [f"{r['ratios_vs_reference'][m]:.2f}" if m in r["ratios_vs_reference"] else "-" for m in rn]
-                 + [f"{r['warm_speedup_over_cold']:.1f}" if "warm_speedup_over_cold" in r else "-"] for r in results])
+                 + [sp(r, "warm_speedup_over_cold"), sp(r, "warm_block_speedup_over_cold")] for r in results])
     t3 = _table(["mesh", "n"] + [f"1st {SHORT[m]}" for m in names], [key(r) + [cellt(r, m, "first_s") for m in names]
                                                                     for r in results])
     t4 = _table(["mesh", "n"] + [SHORT[m] for m in rn],
@@ -333,7 +350,8 @@ def main(argv: list[str] | None = None) -> dict:
         acceptance[r["mesh"]] = {
             "ours_si_le_reference": rr.get("ours_si", float("inf")) <= 1.0,
             "best_ours": r.get("best_ours"), "best_ours_le_reference": r.get("best_ours_over_reference", 9) <= 1.0,
-            "warm_ge_3x_cold": r.get("warm_speedup_over_cold", 0.0) >= 3.0,
+            "warm_ge_3x_cold": max(r.get("warm_speedup_over_cold", 0.0), r.get("warm_block_speedup_over_cold", 0.0))
+            >= 3.0,
             "grads_agree_1e-6": all(d <= 1e-6 for m, d in r["grad_rel_diff_vs_reference"].items()
                                     if "trunc" not in m and m != "dense_autodiff"),
         }
