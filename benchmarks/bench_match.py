@@ -33,6 +33,7 @@ import jax
 jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from _timing import write_results  # noqa: E402
 from bench_operators import shared_dir  # noqa: E402
@@ -78,12 +79,14 @@ def _ours(cat: js.Mesh, lion: js.Mesh, lm: np.ndarray) -> tuple[dict, dict]:
     t["second_call"] = dict(res.timings)
     p2p["fit"], p2p["zoomout50"] = np.asarray(res.p2p_fit), np.asarray(res.p2p_21)
     M2 = js.laplacian(lion.replace(vertices=lion.vertices / np.sqrt(float(lion.total_area))))[1]
+    b = (res.fmap_fit, res.evecs1, res.evecs2, M2)
+    nn = {"nn_dtype": jnp.float32}  # match's default precision of the nearest-neighbour scores
     for name, fn in (
-        ("icp", lambda: js.icp_refine(res.fmap_fit, res.evecs1, res.evecs2, M2, oversample=1.2)),
-        ("icp_plain", lambda: js.icp_refine(res.fmap_fit, res.evecs1, res.evecs2, M2)),
-        ("zoomout100", lambda: js.zoomout(res.fmap_fit, res.evecs1, res.evecs2, M2, k_end=100, oversample=1.2)),
-        ("zoomout50_plain", lambda: js.zoomout(res.fmap_fit, res.evecs1, res.evecs2, M2, k_end=50)),
-        ("zoomout100_plain", lambda: js.zoomout(res.fmap_fit, res.evecs1, res.evecs2, M2, k_end=100)),
+        ("icp", lambda: js.icp_refine(*b, oversample=1.2, **nn)),
+        ("icp_plain", lambda: js.icp_refine(*b, **nn)),
+        ("zoomout100", lambda: js.zoomout(*b, k_end=100, oversample=1.2, **nn)),
+        ("zoomout50_plain", lambda: js.zoomout(*b, k_end=50, **nn)),
+        ("zoomout100_plain", lambda: js.zoomout(*b, k_end=100, **nn)),
     ):
         t0 = time.perf_counter()
         p2p[name] = np.asarray(jax.block_until_ready(fn())[1])

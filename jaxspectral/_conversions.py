@@ -9,7 +9,7 @@ for the spectral dimensions used here (k >= 20), beats a KD-tree on the CPU as w
 from __future__ import annotations
 
 from functools import partial
-from typing import Literal
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -33,6 +33,7 @@ def nearest_neighbors(
     queries: Float[Array, "n2 d"],
     block: int | None = None,
     method: Literal["auto", "jax", "host"] = "auto",
+    score_dtype: Any = None,
 ) -> Int[Array, " n2"]:
     """Index in ``points`` of the nearest neighbour of every row of ``queries`` (Euclidean), shape (n2,).
 
@@ -41,7 +42,13 @@ def nearest_neighbors(
     ``"host"``: the same blocks with NumPy's BLAS through a host callback (works under ``jit``), 1.5x faster on
     a 2-core CPU (cat 7207 x lion 5000 points in 60 dimensions: 0.072 s against 0.11 s, same indices).
     ``"auto"``: host on the CPU backend, JAX elsewhere. Ties resolve to the lowest index in both.
+    ``score_dtype`` (default: the inputs' dtype) is the precision of the scores: ``float32`` halves the time of
+    float64 inputs (cat x lion, 60 dimensions: 0.042 s against 0.094 s) and only reorders neighbours whose
+    distances agree to ~1e-7 relative (ZoomOut on cat -> lion: error x1000 19.79 / 21.14 at k = 50 / 100 with
+    float32 scores against 19.79 / 21.13 exact).
     """
+    if score_dtype is not None:
+        points, queries = points.astype(score_dtype), queries.astype(score_dtype)
     if method == "auto":
         method = "host" if jax.default_backend() == "cpu" else "jax"
     block = _default_block(points.shape[0]) if block is None else int(block)
@@ -85,20 +92,22 @@ def fmap_to_p2p(
     evecs1: Float[Array, "n1 K1"],
     evecs2: Float[Array, "n2 K2"],
     adjoint: bool = False,
+    score_dtype: Any = None,
 ) -> Int[Array, " n2"]:
     """Point-to-point map ``p2p_21`` from a functional map by nearest neighbours in the spectral embedding.
 
     Vertex ``y`` of mesh 2 goes to the vertex ``x`` of mesh 1 minimising ``||Phi2[y] - C Phi1[x]||`` (default:
     rows ``Phi1 C^T`` against ``Phi2``), or with ``adjoint=True`` ``||Phi2[y] C - Phi1[x]||`` (the adjoint
     transports the diracs of mesh 2 instead). Only the first ``k1``, ``k2`` columns of the bases are used.
+    ``score_dtype``: see :func:`nearest_neighbors`.
     """
     k2, k1 = fmap_12.shape
     if evecs1.shape[1] < k1 or evecs2.shape[1] < k2:
         raise ValueError(f"fmap of shape {fmap_12.shape} needs at least ({k1}, {k2}) basis vectors; got "
                          f"{evecs1.shape[1]} and {evecs2.shape[1]}")
     if adjoint:
-        return nearest_neighbors(evecs1[:, :k1], evecs2[:, :k2] @ fmap_12)
-    return nearest_neighbors(evecs1[:, :k1] @ fmap_12.T, evecs2[:, :k2])
+        return nearest_neighbors(evecs1[:, :k1], evecs2[:, :k2] @ fmap_12, score_dtype=score_dtype)
+    return nearest_neighbors(evecs1[:, :k1] @ fmap_12.T, evecs2[:, :k2], score_dtype=score_dtype)
 
 
 def p2p_to_fmap(

@@ -117,6 +117,7 @@ def _vertex_face_slots(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarra
     return fidx, cidx, valid
 
 
+@partial(jax.jit, static_argnames=("kind",))
 def laplacian_mask(
     evals1: Float[Array, " k1"], evals2: Float[Array, " k2"], kind: Literal["standard", "resolvent"] = "resolvent",
     gamma: float = 0.5,

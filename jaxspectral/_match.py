@@ -112,6 +112,7 @@ def match(
     area_normalize: bool = True,
     solver: Literal["closed_form", "lbfgs"] = "closed_form",
     oversample: float = 1.2,
+    nn_dtype: Any = jnp.float32,
     verbose: bool = False,
 ) -> MatchResult:
     """Match two shapes with functional maps: ``fmap_12`` and ``p2p_21`` (mesh 2 -> mesh 1 vertices).
@@ -141,6 +142,9 @@ def match(
         Exact Cholesky solve of the quadratic energy (default) or optimistix L-BFGS on it.
     oversample : float
         ZoomOut's and ICP's mesh-2 basis size relative to mesh 1's (1.0: plain, square refinement).
+    nn_dtype : dtype or None
+        Precision of the nearest-neighbour scores of the p2p conversions (:func:`jaxspectral.nearest_neighbors`):
+        float32 by default (half the time; cat -> lion errors unchanged to 0.01), ``None`` for the working dtype.
 
     Returns
     -------
@@ -177,12 +181,12 @@ def match(
         sign = jnp.sign(U1[0, 0] * U2[0, 0])
         C0 = jnp.zeros((k, k), A.dtype).at[0, 0].set(sign * jnp.sqrt(jnp.sum(M2.diag) / jnp.sum(M1.diag)))
         C = fit_fmap(data, w, C0=C0)
-    p2p_fit = jax.block_until_ready(fmap_to_p2p(C, U1, U2))
+    p2p_fit = jax.block_until_ready(fmap_to_p2p(C, U1, U2, score_dtype=nn_dtype))
     timings["fit"] = time.perf_counter() - t0 - timings["preprocess"]
     if refine == "zoomout":
-        Cr, p2p = zoomout(C, U1, U2, M2, k_end=k_final, oversample=oversample)
+        Cr, p2p = zoomout(C, U1, U2, M2, k_end=k_final, oversample=oversample, nn_dtype=nn_dtype)
     elif refine == "icp":
-        Cr, p2p = icp_refine(C, U1, U2, M2, oversample=oversample)
+        Cr, p2p = icp_refine(C, U1, U2, M2, oversample=oversample, nn_dtype=nn_dtype)
     elif refine is None:
         Cr, p2p = C, p2p_fit
     else:  # validated on entry

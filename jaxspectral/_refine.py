@@ -8,6 +8,7 @@ to its final size with zeros outside the current block, which leaves the nearest
 from __future__ import annotations
 
 from functools import partial
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +25,7 @@ def _orthogonalize(C: Array) -> Array:
     return U @ Vt
 
 
-@partial(jax.jit, static_argnames=("n_iter", "adjoint", "oversample"))
+@partial(jax.jit, static_argnames=("n_iter", "adjoint", "oversample", "nn_dtype"))
 def icp_refine(
     fmap_12: Float[Array, "k2 k1"],
     evecs1: Float[Array, "n1 K1"],
@@ -33,6 +34,7 @@ def icp_refine(
     n_iter: int = 10,
     adjoint: bool = False,
     oversample: float = 1.0,
+    nn_dtype: Any = None,
 ) -> tuple[Float[Array, "k2o k1"], Int[Array, " n2"]]:
     """Iterative closest point on the spectral embeddings (Ovsjanikov et al. 2012): alternate the p2p map by
     nearest neighbours and the closest orthogonal functional map (SVD of its projection).
@@ -40,6 +42,7 @@ def icp_refine(
     ``oversample`` > 1 refines a ``(round(oversample k1), k1)`` semi-orthogonal map instead (a square input is
     padded with zero rows), for the reason given in :func:`zoomout`. Measured on cat -> lion (5 landmarks, map
     fitted by :func:`jaxspectral.match`, 10 iterations): error 24.6 with oversample 1.0, 19.7 with 1.2.
+    ``nn_dtype`` as in :func:`zoomout`.
 
     Returns
     -------
@@ -55,7 +58,9 @@ def icp_refine(
     C0 = jnp.zeros((k2o, k1), fmap_12.dtype).at[:k2].set(fmap_12)
 
     def p2p(C):
-        return nearest_neighbors(P1 @ C.T, P2) if not adjoint else nearest_neighbors(P1, P2 @ C)
+        if adjoint:
+            return nearest_neighbors(P1, P2 @ C, score_dtype=nn_dtype)
+        return nearest_neighbors(P1 @ C.T, P2, score_dtype=nn_dtype)
 
     def body(_, C):
         return _orthogonalize(P2.T @ (mass2 @ P1[p2p(C)]))
@@ -69,7 +74,7 @@ def zoomout_k2(k1: int, oversample: float) -> int:
     return max(k1, int(round(oversample * k1)))
 
 
-@partial(jax.jit, static_argnames=("k_end", "step", "adjoint", "oversample"))
+@partial(jax.jit, static_argnames=("k_end", "step", "adjoint", "oversample", "nn_dtype"))
 def zoomout(
     fmap_12: Float[Array, "k2 k1"],
     evecs1: Float[Array, "n1 K1"],
@@ -80,6 +85,7 @@ def zoomout(
     adjoint: bool = False,
     column_weights: Float[Array, " k2_end"] | None = None,
     oversample: float = 1.0,
+    nn_dtype: Any = None,
 ) -> tuple[Float[Array, "k2_end k_end"], Int[Array, " n2"]]:
     """ZoomOut (Melzi et al. 2019): from a map on ``k1`` functions, repeat ``p2p <- NN(Phi1 C^T, Phi2)`` and
     ``C <- Phi2^T M2 Phi1[p2p]`` while growing the size by ``step`` up to ``k_end`` (``(k_end - k1) / step``
@@ -93,6 +99,8 @@ def zoomout(
     A square starting map is padded with zero rows. ``adjoint`` matches ``Phi2 C`` against ``Phi1`` instead
     (see :func:`jaxspectral.fmap_to_p2p`; square maps).
     ``column_weights`` (k2_end,) scales the embedding coordinates of the nearest-neighbour search (default 1).
+    ``nn_dtype``: precision of the nearest-neighbour scores (:func:`jaxspectral.nearest_neighbors`; ``float32``
+    halves their time, which is most of ZoomOut's).
 
     Returns
     -------
@@ -121,8 +129,8 @@ def zoomout(
         # rows of C beyond the current k2 are zero: those coordinates of Phi1 C^T vanish and Phi2's add a
         # constant per query, so the padded search equals the unpadded one
         if adjoint:
-            return nearest_neighbors(P1 * wts[None, :], (P2 @ C) * wts[None, :])
-        return nearest_neighbors((P1 @ C.T) * wts[None, :], P2 * wts[None, :])
+            return nearest_neighbors(P1 * wts[None, :], (P2 @ C) * wts[None, :], score_dtype=nn_dtype)
+        return nearest_neighbors((P1 @ C.T) * wts[None, :], P2 * wts[None, :], score_dtype=nn_dtype)
 
     def body(i, C):
         k_new = k1 + (i + 1) * step
