@@ -1,0 +1,123 @@
+"""ZoomOut variants on cat -> lion: does the error still grow from k = 50 to k = 100?
+
+An exploration script (not a peer comparison): starting from ``js.match``'s fitted 35 x 35 map (defaults, first 5
+landmarks), it runs ZoomOut 35 -> 100 (mesh 2 oversampled 1.2x, step 1) in NumPy with modified nearest-neighbour
+embeddings and reports the error x1000 (mean geodesic distance on the cat / sqrt(area), our heat geodesics) at
+k = 50 and k = 100. Variants (``--variants``, any of):
+
+* ``base``: plain oversampled ZoomOut, what ``js.zoomout(..., oversample=1.2)`` computes;
+* ``descr:A``: the (unit-rms) WKS descriptors of ``match`` appended to both embeddings at weight ``A`` times the rms
+  norm of the 60-column embedding;
+* ``descr_scaled:A``: the same with the weight rescaled to the current embedding's rms norm at every k;
+* ``spectral_weight:P``: spectral coordinates weighted by ``(lambda2_j + lambda2_1)^-P``;
+* ``adjoint:B``: an extra block ``B Phi1`` against ``B Phi2 C`` (the adjoint map's embedding);
+* ``pin``: landmark vertices forced to their landmark after every conversion.
+
+Command: ``python benchmarks/bench_zoomout_variants.py`` (results in ``benchmarks/results/zoomout_variants.json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+from _timing import write_results  # noqa: E402
+from bench_operators import shared_dir  # noqa: E402
+
+import jaxspectral as js  # noqa: E402
+from jaxspectral._conversions import _host_nearest_neighbors  # noqa: E402
+
+DEFAULT = ["base", "descr:0.3", "descr:0.5", "descr:1", "descr_scaled:0.5", "descr_scaled:1", "descr_scaled:2",
+           "spectral_weight:0.25", "spectral_weight:-0.25", "adjoint:0.5", "pin"]
+
+
+def main(argv: list[str] | None = None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", nargs="+", default=DEFAULT)
+    ap.add_argument("--oversample", type=float, default=1.2)
+    ap.add_argument("--results-dir", default=None)
+    args = ap.parse_args(argv)
+    shared = shared_dir()
+    if shared is None or not (shared / "data/pyfm/cat-00.off").exists():
+        sys.exit("bench_zoomout_variants needs ../shared/data/pyfm")
+    root = shared / "data/pyfm"
+    t_start = time.perf_counter()
+    lm = np.loadtxt(root / "landmarks.txt", dtype=int)[:5]
+    gt = np.loadtxt(root / "lion2cat", dtype=int)
+    cat, lion = js.load_mesh(root / "cat-00.off"), js.load_mesh(root / "lion-00.off")
+    uniq, inv = np.unique(gt, return_inverse=True)
+    D = js.geodesic_distances(cat, uniq)
+    scale = 1000.0 / np.sqrt(float(cat.total_area))
+
+    def err(p):
+        return float(np.mean(D[inv, np.asarray(p)]) * scale)
+
+    o = args.oversample
+    k_end = 100
+    r = js.match(cat, lion, landmarks=lm, refine=None, k_final=k_end, oversample=o)
+    C0, U1, U2 = np.asarray(r.fmap_fit), np.asarray(r.evecs1), np.asarray(r.evecs2)
+    ev2 = np.asarray(r.evals2)
+    d1, d2 = np.asarray(r.descr1), np.asarray(r.descr2)
+    m2 = np.asarray(js.laplacian(lion.replace(vertices=lion.vertices / jnp.sqrt(lion.total_area)))[1].diag)
+    d1 = d1 / np.sqrt(np.mean(np.sum(d1**2, 1)))
+    d2 = d2 / np.sqrt(np.mean(np.sum(d2**2, 1)))
+    emb_norm = np.sqrt(np.mean(np.sum(U2[:, :60] ** 2, 1)))
+
+    def k2of(k):
+        return max(k, int(round(o * k)))
+
+    def zoomout(descr=0.0, descr_scaled=False, power=0.0, adjoint=0.0, pin=False):
+        C, out = C0.copy(), {}
+        for k in range(C0.shape[1], k_end + 1):
+            kk2 = k2of(k)
+            Ck = np.zeros((kk2, k))
+            Ck[: min(kk2, C.shape[0]), : min(k, C.shape[1])] = C[:kk2, :k]
+            wt = (ev2[:kk2] + ev2[1]) ** (-power)
+            P, Q = [U1[:, :k] @ Ck.T * wt], [U2[:, :kk2] * wt]
+            if adjoint:
+                P.append(adjoint * U1[:, :k])
+                Q.append(adjoint * U2[:, :kk2] @ Ck)
+            if descr:
+                a = descr * (np.sqrt(np.mean(np.sum(U2[:, :kk2] ** 2, 1))) if descr_scaled else emb_norm)
+                P.append(a * d1)
+                Q.append(a * d2)
+            p = _host_nearest_neighbors(np.hstack(P).astype(np.float32), np.hstack(Q).astype(np.float32), 512)
+            if pin:
+                p[lm[:, 1]] = lm[:, 0]
+            if k in (50, 100):
+                out[str(k)] = err(p)
+            if k < k_end:
+                C = U2[:, : k2of(k + 1)].T @ (m2[:, None] * U1[p, : k + 1])
+        return out
+
+    rows = {"fitted": {"fit": err(r.p2p_fit)}}
+    for v in args.variants:
+        name, _, val = v.partition(":")
+        x = float(val) if val else 0.0
+        kw = {"base": {}, "descr": {"descr": x}, "descr_scaled": {"descr": x, "descr_scaled": True},
+              "spectral_weight": {"power": x}, "adjoint": {"adjoint": x}, "pin": {"pin": True}}.get(name)
+        if kw is None:
+            sys.exit(f"unknown variant {v!r}")
+        t0 = time.perf_counter()
+        rows[v] = zoomout(**kw)
+        print(f"{v:24s} k = 50: {rows[v]['50']:6.2f}   k = 100: {rows[v]['100']:6.2f}   "
+              f"({time.perf_counter() - t0:.1f} s)", flush=True)
+    payload = {"benchmark": "zoomout_variants", "command": " ".join(sys.argv), "oversample": o,
+               "errors_x1000": rows, "total_wall_s": time.perf_counter() - t_start}
+    path = write_results("zoomout_variants", payload, args.results_dir)
+    print(f"wrote {path}")
+    return payload
+
+
+if __name__ == "__main__":
+    main()
