@@ -97,18 +97,24 @@ def _ours(cat: js.Mesh, lion: js.Mesh, lm: np.ndarray) -> tuple[dict, dict]:
     return t, p2p
 
 
+def load_cat_lion(script: str) -> tuple[Path, np.ndarray, np.ndarray, js.Mesh, js.Mesh]:
+    """The shared README's setting: data folder, the first 5 landmarks (p, 2), lion -> cat ground truth (n2,),
+    cat and lion meshes. Exits with a message when ``../shared/data/pyfm`` is absent."""
+    shared = shared_dir()
+    if shared is None or not (shared / "data/pyfm/cat-00.off").exists():
+        sys.exit(f"{script} needs ../shared/data/pyfm (cat-00, lion-00, landmarks, lion2cat)")
+    root = shared / "data/pyfm"
+    lm = np.loadtxt(root / "landmarks.txt", dtype=int)[:5]
+    gt = np.loadtxt(root / "lion2cat", dtype=int)
+    return root, lm, gt, js.load_mesh(root / "cat-00.off"), js.load_mesh(root / "lion-00.off")
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-pyfm", action="store_true")
     ap.add_argument("--results-dir", default=None)
     args = ap.parse_args(argv)
-    shared = shared_dir()
-    if shared is None or not (shared / "data/pyfm/cat-00.off").exists():
-        sys.exit("bench_match needs ../shared/data/pyfm (cat-00, lion-00, landmarks, lion2cat)")
-    root = shared / "data/pyfm"
-    lm = np.loadtxt(root / "landmarks.txt", dtype=int)[:5]
-    gt = np.loadtxt(root / "lion2cat", dtype=int)
-    cat, lion = js.load_mesh(root / "cat-00.off"), js.load_mesh(root / "lion-00.off")
+    root, lm, gt, cat, lion = load_cat_lion("bench_match")
 
     t_ours, p_ours = _ours(cat, lion, lm)
     t_pyfm, p_pyfm = _pyfm(root / "cat-00.off", root / "lion-00.off", lm) if not args.no_pyfm else ({}, {})

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from _timing import write_results  # noqa: E402
-from bench_operators import shared_dir  # noqa: E402
+from bench_match import load_cat_lion  # noqa: E402
 
 import jaxspectral as js  # noqa: E402
 from jaxspectral._conversions import _host_nearest_neighbors  # noqa: E402
@@ -47,14 +47,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--oversample", type=float, default=1.2)
     ap.add_argument("--results-dir", default=None)
     args = ap.parse_args(argv)
-    shared = shared_dir()
-    if shared is None or not (shared / "data/pyfm/cat-00.off").exists():
-        sys.exit("bench_zoomout_variants needs ../shared/data/pyfm")
-    root = shared / "data/pyfm"
     t_start = time.perf_counter()
-    lm = np.loadtxt(root / "landmarks.txt", dtype=int)[:5]
-    gt = np.loadtxt(root / "lion2cat", dtype=int)
-    cat, lion = js.load_mesh(root / "cat-00.off"), js.load_mesh(root / "lion-00.off")
+    _, lm, gt, cat, lion = load_cat_lion("bench_zoomout_variants")
     uniq, inv = np.unique(gt, return_inverse=True)
     D = js.geodesic_distances(cat, uniq)
     scale = 1000.0 / np.sqrt(float(cat.total_area))
