@@ -146,6 +146,9 @@ def test_nearest_neighbors_and_conversions():
     np.testing.assert_array_equal(batched, np.stack([ref, ref[::-1]]))
     with pytest.raises(ValueError, match="unknown method"):
         js.nearest_neighbors(pts, q, method="kdtree")
+    # float32 scores of float64 points: the same neighbours up to near-ties (random points: none)
+    for method in ("jax", "host"):
+        np.testing.assert_array_equal(js.nearest_neighbors(pts, q, method=method, score_dtype=jnp.float32), ref)
     mesh = js.shapes.ellipsoid(3)
     C, M = js.laplacian(mesh)
     w, U = js.eigsh(C, M, 30)
@@ -155,6 +158,9 @@ def test_nearest_neighbors_and_conversions():
     np.testing.assert_allclose(js.p2p_to_fmap(ident, U, U), jnp.eye(30), atol=1e-9)
     assert float(jnp.mean(js.fmap_to_p2p(fm, U, U) == ident)) > 0.95
     assert float(jnp.mean(js.fmap_to_p2p(fm, U, U, adjoint=True) == ident)) > 0.95
+    assert float(jnp.mean(js.fmap_to_p2p(fm, U, U, score_dtype=jnp.float32) == ident)) > 0.95
+    Cz, pz = js.zoomout(fm[:20, :20], U, U, M, k_end=30, nn_dtype=jnp.float32)
+    assert Cz.dtype == fm.dtype and float(jnp.mean(pz == ident)) > 0.95
     soft = js.soft_p2p(fm[:10, :10], U, U, temperature=1e-3)
     np.testing.assert_allclose(jnp.sum(soft, axis=1), 1.0, rtol=1e-10)
     with pytest.raises(ValueError, match="basis vectors"):
