@@ -266,6 +266,12 @@ def flip_barrier(vertices: Float[Array, "n 3"], faces: Any, vertices0: Float[Arr
     return jnp.mean(pen) if reduction == "mean" else jnp.sum(pen)
 
 
+@jax.jit
+def _count_flips(vertices: Array, faces: Array, vertices0: Array) -> Array:
+    """Faces whose normal is reversed (or degenerate) relative to the initial mesh, as ``mesh_quality`` counts."""
+    return jnp.sum(jnp.sum(_face_cross(vertices, faces) * _face_cross(vertices0, faces), axis=1) <= 0)
+
+
 def triangle_quality(vertices: Float[Array, "n 3"], faces: Any) -> Float[Array, " m"]:
     r"""Aspect-ratio quality ``q = 4 sqrt(3) A / (l_0^2 + l_1^2 + l_2^2)`` in ``[0, 1]`` (1 equilateral, 0
     degenerate), per face."""
@@ -371,6 +377,7 @@ def optimize_shape(
     fixed: Any = None,
     decay_target: float = 0.05,
     grad_clip: float | None = None,
+    reject_flips: bool = True,
     tol: float | None = None,
     tol_metric: str = "eig_error",
     patience: int | None = None,
@@ -418,6 +425,11 @@ def optimize_shape(
         Final value of the cosine decay passed to ``loss_fn``.
     grad_clip : float, optional
         Clip each gradient entry to ``[-grad_clip, grad_clip]`` before Adam (Cosmo et al. clip at 1e-4).
+    reject_flips : bool
+        Safeguard: a step that would flip a face not flipped before (normal reversed relative to the initial
+        mesh) is not taken; the learning rate is halved for the next try and grows back (x2 per accepted step) to
+        ``lr``. Rejected steps count towards ``steps`` and show as ``metrics["rejected"] = 1``. The barriers
+        make flips rare; this makes them impossible.
     tol, tol_metric : early stop when ``metrics[tol_metric] <= tol``.
     patience : int, optional
         Early stop when the loss has not improved for this many steps.
@@ -507,29 +519,38 @@ def optimize_shape(
     mrec: dict[str, list] = {}
     best, since_best, stopped, evals_last = np.inf, 0, "steps", None
     done = 0
+    faces_j = jnp.asarray(mesh.topology.faces)
+    n_flip = int(_count_flips(v, faces_j, v0)) if reject_flips else 0
+    lr_scale = 1.0
     for i in range(steps):
         t0 = time.perf_counter()
         if use_lobpcg and (precond is None or i % max(precond_every, 1) == 0):
             precond = FactorizedPreconditioner.build(*operators(v))
         decay = cosine_decay(i, steps, decay_target).astype(dtype)
         start = x0 if (warm_start or x0 is None) else x0_cold
-        v_new, state, x0_new, loss, metrics, iters, conv, evals = step_fn(v, state, start, precond, decay,
-                                                                           jnp.asarray(lr, dtype))
+        v_new, state_new, x0_new, loss, metrics, iters, conv, evals = step_fn(
+            v, state, start, precond, decay, jnp.asarray(lr * lr_scale, dtype))
         loss_f = float(loss)
+        rejected = False
+        if reject_flips:
+            n_new = int(_count_flips(v_new, faces_j, v0))
+            rejected = n_new > n_flip
+            lr_scale = 0.5 * lr_scale if rejected else min(1.0, 2.0 * lr_scale)
         dt = time.perf_counter() - t0
         record = {"loss": loss_f, **{key: float(val) for key, val in metrics.items()}, "decay": float(decay),
-                  "solver_iterations": int(iters), "converged": bool(conv), "time": dt}
+                  "rejected": float(rejected), "solver_iterations": int(iters), "converged": bool(conv), "time": dt}
         if not np.isfinite(loss_f):
             stopped = "nonfinite"
             break
-        v, x0 = v_new, x0_new
+        if not rejected:
+            v, state, x0 = v_new, state_new, x0_new
         evals_last = np.asarray(evals) if n_eig is not None else None
         done = i + 1
         rec["loss"].append(loss_f)
         rec["iters"].append(int(iters))
         rec["conv"].append(bool(conv))
         rec["time"].append(dt)
-        for key in (*metrics, "decay"):
+        for key in (*metrics, "decay", "rejected"):
             mrec.setdefault(key, []).append(record[key])
         if every and (i % every == 0 or i == steps - 1):
             extra = " ".join(f"{key}={record[key]:.3e}" for key in metrics)

@@ -225,3 +225,25 @@ def test_boundary_option_errors():
         jo.isospectralize(js.shapes.disc(3), target, 5, 1, boundary="robin")
     with pytest.raises(ValueError, match="k \\+ 1 = 11"):
         jo.isospectralize(sphere, target[:10], 10, 1)
+
+
+def test_reject_flips_safeguard(sphere):
+    """Pulling one vertex to the antipode flips its faces; with the safeguard no step that flips is taken."""
+    v0 = sphere.vertices
+    target = -v0[0]
+
+    def loss_fn(v, evals, evecs, decay):
+        d = jnp.sum((v[0] - target) ** 2)
+        return d, {"dist": d}
+
+    kw = dict(lr=0.05, decay_target=1.0)
+    free = np.zeros((sphere.n_vertices, 3), bool)
+    free[0] = True
+    plain = jo.optimize_shape(sphere, loss_fn, 60, reject_flips=False, free=free, **kw)
+    safe = jo.optimize_shape(sphere, loss_fn, 60, free=free, **kw)
+    assert js.mesh_quality(plain.mesh.vertices, sphere.faces, v0)["n_flipped"] > 0
+    assert js.mesh_quality(safe.mesh.vertices, sphere.faces, v0)["n_flipped"] == 0
+    rejected = safe.history.metrics["rejected"]
+    assert rejected.sum() > 0 and rejected[0] == 0
+    # it still moved the vertex as far as it could: inward, towards the target
+    assert float(safe.history.metrics["dist"][-1]) < float(safe.history.metrics["dist"][0])
