@@ -39,6 +39,7 @@ from jaxspectral import _batch as jb  # noqa: E402
 from jaxspectral import _optimize as jo  # noqa: E402
 
 K = 20
+EXTRA: dict = {}  # extra isospectralize options from the command line (--reject-flips)
 
 
 def load_pair(quick: bool):
@@ -73,7 +74,7 @@ def dense_spectrum_fn(mesh, k):
 
 def run_one(mesh, target, steps, label, **kw):
     t0 = time.perf_counter()
-    res = jo.isospectralize(mesh, target, K, steps, **kw)
+    res = jo.isospectralize(mesh, target, K, steps, **{**EXTRA, **kw})
     total = time.perf_counter() - t0
     w = np.asarray(js.spectrum(res.mesh, K + 1, method="shift_invert")[0])
     h = res.history
@@ -99,8 +100,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--baseline-steps-4k", type=int, default=5, help="dense baseline steps at 4k (slow)")
     ap.add_argument("--full", action="store_true", help="also shift-invert at 16k")
+    ap.add_argument("--reject-flips", action="store_true", help="optimize_shape's flip safeguard on")
+    ap.add_argument("--name", default=None, help="results file name (default optimize / optimize_quick)")
     ap.add_argument("--results-dir", default=None)
     args = ap.parse_args(argv)
+    if args.reject_flips:
+        EXTRA["reject_flips"] = True
     steps = args.steps or (10 if args.quick else 100)
     v, f, vt, name = load_pair(args.quick)
     levels = (0,) if args.quick else (0, 1, 2)
@@ -142,7 +147,8 @@ def main(argv: list[str] | None = None) -> dict:
           ", ".join(f"{key} {val:.1f} meshes/s" for key, val in throughput.items()))
     payload = {"quick": args.quick, "problem": name, "k": K, "steps": steps, "runs": rows, "warm_vs_cold": warm_cold,
                "batch": {"B": B, "n": base.n_vertices, "timings": tim, "meshes_per_s": throughput}}
-    path = write_results("optimize_quick" if args.quick else "optimize", payload, args.results_dir)
+    out_name = args.name or ("optimize_quick" if args.quick else "optimize")
+    path = write_results(out_name, payload, args.results_dir)
     print(f"wrote {path}")
     return payload
 

@@ -377,7 +377,7 @@ def optimize_shape(
     fixed: Any = None,
     decay_target: float = 0.05,
     grad_clip: float | None = None,
-    reject_flips: bool = True,
+    reject_flips: bool = False,
     tol: float | None = None,
     tol_metric: str = "eig_error",
     patience: int | None = None,
@@ -426,10 +426,13 @@ def optimize_shape(
     grad_clip : float, optional
         Clip each gradient entry to ``[-grad_clip, grad_clip]`` before Adam (Cosmo et al. clip at 1e-4).
     reject_flips : bool
-        Safeguard: a step that would flip a face not flipped before (normal reversed relative to the initial
-        mesh) is not taken; the learning rate is halved for the next try and grows back (x2 per accepted step) to
-        ``lr``. Rejected steps count towards ``steps`` and show as ``metrics["rejected"] = 1``. The barriers
-        make flips rare; this makes them impossible.
+        Safeguard (off by default): a step that would flip a face not flipped before (normal reversed relative to
+        the initial mesh) is not taken; the learning rate is halved for the next try and grows back (x2 per
+        accepted step) to ``lr``. Rejected steps count towards ``steps`` and show as ``metrics["rejected"] = 1``.
+        Measured on the isospectralisation preset (round_cuber, k = 20, 100 steps, ``benchmarks/RESULTS.md``):
+        final error 0.0069 against 0.0061 at 1k, 0.0072-0.0074 against 0.0064 at 4k and 0.029 against 0.013 at
+        16k, because faces that flip and recover mid-run are refused too; without it one 4k run ended with 2
+        flipped faces out of 7984.
     tol, tol_metric : early stop when ``metrics[tol_metric] <= tol``.
     patience : int, optional
         Early stop when the loss has not improved for this many steps.

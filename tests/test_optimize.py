@@ -240,7 +240,7 @@ def test_reject_flips_safeguard(sphere):
     free = np.zeros((sphere.n_vertices, 3), bool)
     free[0] = True
     plain = jo.optimize_shape(sphere, loss_fn, 60, reject_flips=False, free=free, **kw)
-    safe = jo.optimize_shape(sphere, loss_fn, 60, free=free, **kw)
+    safe = jo.optimize_shape(sphere, loss_fn, 60, reject_flips=True, free=free, **kw)
     assert js.mesh_quality(plain.mesh.vertices, sphere.faces, v0)["n_flipped"] > 0
     assert js.mesh_quality(safe.mesh.vertices, sphere.faces, v0)["n_flipped"] == 0
     rejected = safe.history.metrics["rejected"]
