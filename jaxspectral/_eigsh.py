@@ -165,18 +165,18 @@ class _FactorCache:
         for a in (cd, co, md, mo, shift):
             h.update(np.ascontiguousarray(a).tobytes())
         key = h.hexdigest()
-        lu = self.store.get(key)
-        if lu is None:
+        factor = self.store.get(key)
+        if factor is None:
             A = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
             A = A + float(shift) * _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
-            lu = factorize_spd(A)
-            self.store[key] = lu
+            factor = factorize_spd(A)
+            self.store[key] = factor
             while len(self.store) > self.size:
                 self.store.popitem(last=False)
         else:
             self.store.move_to_end(key)
         R = np.asarray(R)
-        return lu.solve(R.astype(np.float64)).astype(R.dtype)
+        return factor.solve(R).astype(R.dtype)
 
 
 _FACTORS = _FactorCache()

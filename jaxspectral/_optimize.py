@@ -266,12 +266,6 @@ def flip_barrier(vertices: Float[Array, "n 3"], faces: Any, vertices0: Float[Arr
     return jnp.mean(pen) if reduction == "mean" else jnp.sum(pen)
 
 
-@jax.jit
-def _count_flips(vertices: Array, faces: Array, vertices0: Array) -> Array:
-    """Faces whose normal is reversed (or degenerate) relative to the initial mesh, as ``mesh_quality`` counts."""
-    return jnp.sum(jnp.sum(_face_cross(vertices, faces) * _face_cross(vertices0, faces), axis=1) <= 0)
-
-
 def triangle_quality(vertices: Float[Array, "n 3"], faces: Any) -> Float[Array, " m"]:
     r"""Aspect-ratio quality ``q = 4 sqrt(3) A / (l_0^2 + l_1^2 + l_2^2)`` in ``[0, 1]`` (1 equilateral, 0
     degenerate), per face."""
@@ -297,17 +291,25 @@ def mesh_quality(vertices: Any, faces: Any, vertices0: Any | None = None, degene
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)
     p = v[f]
-    x = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    x = _host_face_cross(v, f)
     area = 0.5 * np.linalg.norm(x, axis=1)
     l2 = np.stack([np.sum((p[:, (k + 1) % 3] - p[:, (k + 2) % 3]) ** 2, axis=1) for k in range(3)], axis=1)
     q = 4.0 * math.sqrt(3.0) * area / np.maximum(np.sum(l2, axis=1), np.finfo(float).tiny)
     out = {"n_degenerate": int(np.sum((q < degenerate_quality) | (area <= 1e-10 * l2.max(axis=1)))),
            "min_quality": float(q.min()), "n_faces": int(f.shape[0])}
     if vertices0 is not None:
-        p0 = np.asarray(vertices0, np.float64)[f]
-        x0 = np.cross(p0[:, 1] - p0[:, 0], p0[:, 2] - p0[:, 0])
-        out["n_flipped"] = int(np.sum(np.sum(x * x0, axis=1) <= 0))
+        out["n_flipped"] = _n_flipped(x, _host_face_cross(np.asarray(vertices0, np.float64), f))
     return out
+
+
+def _host_face_cross(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    p = v[f]
+    return np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+
+
+def _n_flipped(x: np.ndarray, x0: np.ndarray) -> int:
+    """Faces whose normal (face cross product ``x``) is reversed or degenerate against the initial ``x0``."""
+    return int(np.sum(np.sum(x * x0, axis=1) <= 0))
 
 
 # -- drivers -------------------------------------------------------------------------------------------------------
@@ -522,8 +524,9 @@ def optimize_shape(
     mrec: dict[str, list] = {}
     best, since_best, stopped, evals_last = np.inf, 0, "steps", None
     done = 0
-    faces_j = jnp.asarray(mesh.topology.faces)
-    n_flip = int(_count_flips(v, faces_j, v0)) if reject_flips else 0
+    faces_np = np.asarray(mesh.topology.faces)
+    x0_faces = _host_face_cross(np.asarray(v0, np.float64), faces_np)
+    n_flip = _n_flipped(x0_faces, x0_faces) if reject_flips else 0
     lr_scale = 1.0
     for i in range(steps):
         t0 = time.perf_counter()
@@ -536,8 +539,7 @@ def optimize_shape(
         loss_f = float(loss)
         rejected = False
         if reject_flips:
-            n_new = int(_count_flips(v_new, faces_j, v0))
-            rejected = n_new > n_flip
+            rejected = _n_flipped(_host_face_cross(np.asarray(v_new, np.float64), faces_np), x0_faces) > n_flip
             lr_scale = 0.5 * lr_scale if rejected else min(1.0, 2.0 * lr_scale)
         dt = time.perf_counter() - t0
         record = {"loss": loss_f, **{key: float(val) for key, val in metrics.items()}, "decay": float(decay),
@@ -545,8 +547,9 @@ def optimize_shape(
         if not np.isfinite(loss_f):
             stopped = "nonfinite"
             break
+        x0 = x0_new  # the block of the current point, rejected step or not
         if not rejected:
-            v, state, x0 = v_new, state_new, x0_new
+            v, state = v_new, state_new
         evals_last = np.asarray(evals) if n_eig is not None else None
         done = i + 1
         rec["loss"].append(loss_f)

@@ -35,7 +35,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse
-import scipy.sparse.linalg
 from jaxtyping import Array, Float, Int
 
 from ._factor import factorize_spd
@@ -355,11 +354,11 @@ def _solve_host(handle: np.ndarray, r: np.ndarray) -> np.ndarray:
     for idx in np.ndindex(*batch):
         key = int(handle[idx])
         with _FACTORS_LOCK:
-            lu = _FACTORS.get(key)
-        if lu is None:
+            factor = _FACTORS.get(key)
+        if factor is None:
             raise RuntimeError(f"FactorizedPreconditioner: factor {key} was released (its preconditioner object was "
                                "garbage collected); keep the object returned by FactorizedPreconditioner.build alive")
-        out[idx] = lu.solve(np.asarray(r[idx], np.float64)).astype(r.dtype, copy=False)
+        out[idx] = factor.solve(r[idx]).astype(r.dtype, copy=False)
     return out
 
 
@@ -401,7 +400,7 @@ class FactorizedPreconditioner(eqx.Module):
             Shift (must make the matrix definite); default :func:`default_shift`.
         """
         a = (stiffness.to_scipy() + _host_shift(mass, sigma) * mass.to_scipy()).astype(np.float64)
-        factor = _factorize(a)
+        factor = factorize_spd(a)
         key = next(_NEXT_ID)
         with _FACTORS_LOCK:
             _FACTORS[key] = factor
@@ -412,7 +411,3 @@ class FactorizedPreconditioner(eqx.Module):
     def __call__(self, r: Float[Array, "n b"]) -> Float[Array, "n b"]:
         out = jax.ShapeDtypeStruct(r.shape, r.dtype)
         return jax.pure_callback(_solve_host, out, self.handle, r, vmap_method="broadcast_all")
-
-
-def _factorize(a: scipy.sparse.spmatrix):
-    return factorize_spd(a)

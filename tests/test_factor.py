@@ -49,6 +49,16 @@ def test_indefinite_falls_back_to_lu():
 def test_shift_invert_same_with_either_factor(monkeypatch):
     mesh = js.shapes.icosphere(3)
     ref = js.spectrum(mesh, 12, method="shift_invert")[0]
-    monkeypatch.setattr(_factor, "_cholespy", None)
-    lu = js.spectrum(mesh.replace(vertices=mesh.vertices * 1.0), 12, method="shift_invert")[0]
+    kinds = []
+    real = _factor.factorize_spd
+
+    def spy(a, method="auto"):
+        f = real(a, method)
+        kinds.append(f.kind)
+        return f
+
+    monkeypatch.setattr(_factor, "_cholespy", None)  # as where the wheel is missing
+    monkeypatch.setattr("jaxspectral._eigsh.factorize_spd", spy)
+    lu = js.spectrum(mesh, 12, method="shift_invert")[0]
+    assert kinds == ["superlu"]  # the callback ran again, on the fallback factor
     np.testing.assert_allclose(np.asarray(lu), np.asarray(ref), rtol=1e-10, atol=1e-10)
