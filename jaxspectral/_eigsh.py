@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import types
 from collections import OrderedDict
 from typing import Any, Literal, NamedTuple
 
@@ -44,7 +45,7 @@ class EigshInfo(NamedTuple):
     Attributes
     ----------
     iterations : int array
-        Solver iterations (0 for dense, ARPACK's count of operator applications is not exposed: -1).
+        LOBPCG iterations; 0 for dense and shift-invert (ARPACK's count of operator applications is not exposed).
     residuals : (k,) float
         Relative residuals ``||C phi - lambda M phi||_2 / ((|lambda| + shift) ||M phi||_2)``, see
         :func:`relative_residuals`.
@@ -154,26 +155,36 @@ def _shift_invert(C: SymmetricSparse, M: SymmetricSparse, k: int, sigma: float) 
 
 
 class _FactorCache:
-    """Host factors of ``C + shift M`` keyed by a digest of the values (a few reused across a backward pass)."""
+    """Host factors of ``C + shift M`` keyed by a digest of the patterns and values, least recently used first out.
 
-    def __init__(self, size: int = 4):
+    It keeps at least ``size`` factors and more while their matrices have at most ``max_rows`` rows in all: a
+    ``vmap`` of B meshes (callbacks run one batch member after the other) needs B factors at once, or every CG /
+    LOBPCG iteration of the backward pass refactorises every mesh (measured: B = 5 icospheres, 121 factorisations
+    instead of 10 with a 4-entry cache)."""
+
+    def __init__(self, size: int = 4, max_rows: int = 200_000):
         self.size = size
-        self.store: OrderedDict[str, Any] = OrderedDict()
+        self.max_rows = max_rows
+        self.store: OrderedDict[str, tuple[Any, int]] = OrderedDict()
+
+    def _over(self) -> bool:
+        return len(self.store) > self.size and sum(n for _, n in self.store.values()) > self.max_rows
 
     def solve(self, cp, mp, cd, co, md, mo, shift, R):
-        h = hashlib.sha1()
+        h = hashlib.sha1(f"{cp._digest}/{mp._digest}/{np.asarray(cd).dtype}".encode())
         for a in (cd, co, md, mo, shift):
             h.update(np.ascontiguousarray(a).tobytes())
         key = h.hexdigest()
-        factor = self.store.get(key)
-        if factor is None:
+        entry = self.store.get(key)
+        if entry is None:
             A = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
             A = A + float(shift) * _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
             factor = factorize_spd(A)
-            self.store[key] = factor
-            while len(self.store) > self.size:
+            self.store[key] = (factor, A.shape[0])
+            while self._over():
                 self.store.popitem(last=False)
         else:
+            factor = entry[0]
             self.store.move_to_end(key)
         R = np.asarray(R)
         return factor.solve(R).astype(R.dtype)
@@ -229,6 +240,13 @@ def _check_args(C: Any, M: Any, k: Any, method: str) -> None:
         raise ValueError(f"unknown method {method!r}; expected 'auto', 'dense', 'shift_invert' or 'lobpcg'")
     concrete = not any(isinstance(x, jax.core.Tracer) for x in (C.diag, C.offdiag, M.diag, M.offdiag))
     if concrete:
+        for name, arr in (("stiffness diagonal", C.diag), ("stiffness off-diagonal", C.offdiag),
+                          ("mass diagonal", M.diag), ("mass off-diagonal", M.offdiag)):
+            a = np.asarray(arr)
+            bad = np.flatnonzero(~np.isfinite(a))
+            if bad.size:
+                raise ValueError(f"{name} entry {bad[0]} is {a[bad[0]]} ({bad.size} non-finite): check the vertex "
+                                 "coordinates (jaxspectral.Mesh validates them) and degenerate faces")
         md = np.asarray(M.diag)
         bad = np.flatnonzero(~(md > 0))
         if bad.size:
@@ -293,7 +311,8 @@ def eigsh(
         LOBPCG starting block (``b >= k``, e.g. the previous optimisation step's eigenvectors); ignored by the
         other methods.
     sigma : float
-        Shift of the shift-invert method (the field's standard -0.01); any value below ``lambda_1`` works.
+        Shift of the shift-invert method (the field's standard -0.01); must be negative (``C`` is singular, and
+        ARPACK returns the eigenvalues nearest ``sigma``).
     tol : float, optional
         Convergence tolerance on :func:`relative_residuals` (default 1e-9 float64, 1e-2 float32: the float32
         round-off floor of the residual is about ``eps lambda_max(M^-1 C) / lambda_i``, 3e-3 to 7e-3 for LOBPCG on a
@@ -301,7 +320,9 @@ def eigsh(
     maxiter, preconditioner, guard
         LOBPCG controls: iteration cap; a preconditioner approximating ``(C + s M)^{-1}`` (pytree callable on
         (n, b) blocks; default: host factorisation on CPU, AMG V-cycle on accelerators); guard vectors
-        (default ``max(10, k // 5)``).
+        (default ``max(10, k // 5)``, fewer when ``3 (k + guard) > n``). A preconditioner holding a host factor
+        (:class:`jaxspectral.FactorizedPreconditioner`) must stay alive until the backward pass has run: the
+        exact VJP reuses it.
     vjp : {"exact", "truncated"}
         Eigenvector cotangents with the out-of-subspace term solved (projected CG) or dropped.
     gap : float, optional
@@ -336,8 +357,25 @@ def eigsh(
     _check_args(C, M, k, method)
     tol = (1e-9 if C.dtype == jnp.float64 else 1e-2) if tol is None else float(tol)
     chosen = _choose(method, C.shape[0], x0)
+    if chosen == "shift_invert" and not float(sigma) < 0:
+        raise ValueError(f"sigma must be negative (got {sigma}): C is singular, and ARPACK returns the k eigenvalues "
+                         "nearest a positive sigma, which are not the k smallest unless sigma <= lambda_(k-1) / 2")
+    if x0 is not None:
+        if jnp.ndim(x0) != 2 or jnp.shape(x0)[0] != C.shape[0]:
+            raise ValueError(f"x0 must be an (n, b) block with n = {C.shape[0]} rows; got shape {jnp.shape(x0)}")
+        if not isinstance(x0, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x0))):
+            raise ValueError("x0 has non-finite entries")
+    if isinstance(preconditioner, types.FunctionType | functools.partial):
+        preconditioner = jax.tree_util.Partial(preconditioner)  # plain functions become static pytree nodes
     if chosen == "lobpcg" and preconditioner is None and jax.default_backend() != "cpu":
         # the AMG hierarchy is built on the host from concrete values, so outside the compiled solve
+        if any(isinstance(x, jax.core.Tracer) for x in (C.diag, C.offdiag, M.diag, M.offdiag)):
+            raise ValueError(
+                "eigsh(method='lobpcg') under jit/vmap on an accelerator needs a preconditioner built outside the "
+                "transformation: pass preconditioner=jaxspectral.AMGPreconditioner.build(C, M) (its hierarchy is "
+                "set up on the host from concrete matrices; the values it holds are traced, so one build serves "
+                "nearby meshes)"
+            )
         preconditioner = default_preconditioner(jax.lax.stop_gradient(C), jax.lax.stop_gradient(M))
     return _eigsh_impl(C, M, x0, preconditioner, k=k, chosen=chosen, sigma=float(sigma), tol=tol,
                        maxiter=int(maxiter), guard=guard, vjp=vjp, gap=gap, return_info=return_info, throw=throw)
@@ -366,7 +404,7 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
         if preconditioner is None:
             preconditioner = default_preconditioner(Cs, Ms, shift)
         b = k + (guard_size(k) if guard is None else int(guard))
-        b = min(b, n)
+        b = max(k, min(b, n // 3))  # LOBPCG needs 3 b <= n: fewer guard columns on small problems
         if x0 is None:
             x0 = jax.random.normal(jax.random.key(0), (n, b), dtype)
         elif x0.shape[1] < b:

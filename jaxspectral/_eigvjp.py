@@ -239,6 +239,8 @@ def attach_vjp(
     dtype = jnp.result_type(evecs)
     eps = float(jnp.finfo(dtype).eps)
     gap = float(np.sqrt(eps)) if gap is None else float(gap)
+    if not gap >= 0:
+        raise ValueError(f"gap must be >= 0 (a relative eigenvalue gap), got {gap}")
     cg_tol = (1e-10 if dtype == jnp.float64 else 1e-5) if cg_tol is None else float(cg_tol)
     config = (mode, gap, cg_tol, int(cg_maxiter), preconditioner)
     evals = jax.lax.stop_gradient(evals)

@@ -290,11 +290,20 @@ def _lobpcg_kernel(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Array,
         big = jnp.maximum(2 * jnp.max(jnp.diag(g)), jnp.finfo(dtype).tiny * 1e10)
         return jnp.linalg.eigh(g + jnp.diag(jnp.where(valid, 0.0, big)))
 
-    # Initial Rayleigh-Ritz on span(x0).
+    # Initial Rayleigh-Ritz on span(x0). Columns of x0 that are zero or linearly dependent on the others (a warm
+    # start padded with zeros, a repeated column) are dropped by the orthonormalization: replace them by random
+    # columns (fixed key), or they would stay in the block as zero vectors with Ritz value 0.
     x, mx = _normalize(x0, mmul(x0))
-    x, _, _ = _orthonormalize(x, mx, eps)
-    x, _, _ = _orthonormalize(x, mmul(x), eps)
-    lam, z = masked_eigh(x.T @ cmul(x), jnp.ones(b, bool))
+    x, valid, _ = _orthonormalize(x, mx, eps)
+
+    def refill(x):
+        x = jnp.where(valid[None, :], x, jax.random.normal(jax.random.key(7), x.shape, dtype))
+        x, mx = _normalize(x, mmul(x))
+        return _orthonormalize(x, mx, eps)[0]
+
+    x = jax.lax.cond(jnp.all(valid), lambda x: x, refill, x)
+    x, valid, _ = _orthonormalize(x, mmul(x), eps)
+    lam, z = masked_eigh(x.T @ cmul(x), valid)
     x = x @ z
     cx, mx = cmul(x), mmul(x)
     _, rho = _residual(cx, mx, lam, shift)
@@ -381,9 +390,9 @@ def lobpcg(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Float[Array, "
     mass : SymmetricSparse, shape (n, n)
         ``M``, symmetric positive definite; diagonal (lumped, Voronoi) or not (FEM).
     x0 : Array, float, shape (n, b)
-        Starting block, full column rank, ``b >= k`` (``b - k`` guard columns; see :func:`guard_size`). A random
-        block (:func:`initial_block`) or a warm start (e.g. eigenvectors of a nearby mesh, padded with random
-        columns). Its dtype is the working dtype.
+        Starting block, ``b >= k`` (``b - k`` guard columns; see :func:`guard_size`). A random block
+        (:func:`initial_block`) or a warm start (e.g. eigenvectors of a nearby mesh, padded with random columns).
+        Zero or linearly dependent columns are replaced by random ones. Its dtype is the working dtype.
     k : int
         Number of wanted pairs (static).
     preconditioner : callable, optional

@@ -466,7 +466,6 @@ def optimize_shape(
         method = "shift_invert" if (jax.default_backend() == "cpu" and n_sol <= AUTO_LOBPCG_N) else "lobpcg"
     if eig_tol is None and method == "lobpcg":
         eig_tol = 1e-6 if dtype == jnp.float64 else 1e-3
-    dtype = v0.dtype
     if free is None:
         planar = bool(np.all(np.asarray(v0)[:, 2] == 0))
         free = np.ones((n, 3), bool)

@@ -125,6 +125,62 @@ def test_bad_arguments():
         js.eigsh(C, M, 4, method="arpack")
     with pytest.raises(TypeError, match="SymmetricSparse"):
         js.eigsh(C.todense(), M, 4)
+    with pytest.raises(ValueError, match="stiffness off-diagonal entry 5 is nan"):
+        js.eigsh(js.SymmetricSparse(C.pattern, C.diag, C.offdiag.at[5].set(jnp.nan)), M, 4)
+    with pytest.raises(ValueError, match="mass diagonal entry 2 is inf"):
+        js.eigsh(C, js.SymmetricSparse(M.pattern, M.diag.at[2].set(jnp.inf), M.offdiag), 4)
+    with pytest.raises(ValueError, match="sigma must be negative"):
+        js.eigsh(C, M, 4, method="shift_invert", sigma=0.5)
+    with pytest.raises(ValueError, match="gap must be >= 0"):
+        js.eigsh(C, M, 4, method="dense", gap=-1.0)
+    with pytest.raises(ValueError, match="x0 must be an"):
+        js.eigsh(C, M, 4, method="lobpcg", x0=jnp.ones((41, 14)))
+    with pytest.raises(ValueError, match="x0 has non-finite"):
+        js.eigsh(C, M, 4, method="lobpcg", x0=jnp.full((42, 14), jnp.nan))
+
+
+def test_lobpcg_small_problem_clamps_guard():
+    """n = 42, k = 10: the default 10 guard columns would need 3 b = 60 > n; fewer are used."""
+    C, M = js.laplacian(js.shapes.icosphere(1))
+    w, U, info = js.eigsh(C, M, 10, method="lobpcg", return_info=True)
+    assert info.block.shape == (42, 14)
+    np.testing.assert_allclose(w[1:], js.eigsh(C, M, 10, method="dense")[0][1:], rtol=1e-8)
+
+
+def test_factor_cache_keys_on_the_pattern():
+    """Same values, different connectivity (a 60-cycle and 20 triangles): two different factors."""
+    n = 60
+    cyc = np.stack([np.arange(n), (np.arange(n) + 1) % n], 1)
+    tri = np.array([[3 * t + a, 3 * t + b] for t in range(20) for a, b in ((0, 1), (1, 2), (0, 2))])
+    R = jnp.asarray(np.random.default_rng(0).standard_normal((n, 3)))
+    eye = js.SymmetricSparse(js.SparsityPattern.diagonal(n), jnp.ones(n), jnp.zeros(0))
+    for edges in (cyc, tri):
+        e = np.sort(edges, axis=1)
+        A = js.SymmetricSparse(js.SparsityPattern(n, e[:, 0], e[:, 1]), 2.0 * jnp.ones(n), -jnp.ones(len(e)))
+        X = js.HostFactorPreconditioner(A, eye, jnp.asarray(0.1))(R)
+        dense = np.asarray(A.todense()) + 0.1 * np.eye(n)
+        np.testing.assert_allclose(dense @ np.asarray(X), np.asarray(R), atol=1e-10)
+
+
+def test_vmap_backward_factorises_each_mesh_once_per_matrix(monkeypatch):
+    """A vmap of 6 meshes: the exact VJP's CG solves must not evict each other's factors (they did with a
+    4-entry cache: 24 factorisations per mesh)."""
+    import jaxspectral._eigsh as es
+
+    calls = []
+    real = es.factorize_spd
+    monkeypatch.setattr(es, "factorize_spd", lambda a, *args, **kw: calls.append(1) or real(a, *args, **kw))
+    es._FACTORS.store.clear()
+    base = js.shapes.icosphere(2)
+    V = base.vertices[None] * (1 + 0.05 * jax.random.normal(jax.random.key(0), (6, 1, 3)))
+
+    def loss(v):
+        _, U = js.spectrum(base.replace(vertices=v), 6, method="shift_invert")
+        return jnp.sum(U[:, 1:] ** 4)
+
+    g = jax.vmap(jax.grad(loss))(V)
+    assert bool(jnp.all(jnp.isfinite(g)))
+    assert len(calls) <= 2 * 6, len(calls)
 
 
 def test_non_convergence_is_reported():

@@ -67,6 +67,18 @@ def test_plain_function_preconditioner(sphere3):
     _check(res, C, M, _dense_reference(C, M, 8))
 
 
+@pytest.mark.parametrize("start", ["zero column", "repeated column", "zeros"])
+def test_rank_deficient_start_is_refilled(sphere3, start):
+    """Zero or dependent columns of x0 are replaced by random ones (they used to stay as zero vectors: NaN)."""
+    C, M = sphere3
+    x0 = initial_block(C.shape[0], 14, jax.random.key(0), C.dtype)
+    x0 = {"zero column": x0.at[:, 13].set(0.0), "repeated column": x0.at[:, 13].set(x0[:, 0]),
+          "zeros": jnp.zeros_like(x0)}[start]
+    res = lobpcg(C, M, x0, 4, preconditioner=FactorizedPreconditioner.build(C, M))
+    assert bool(res.converged.all())
+    np.testing.assert_allclose(res.eigenvalues[1:], _dense_reference(C, M, 4)[1:], rtol=1e-8)
+
+
 def test_fem_mass():
     C, M = js.laplacian(js.shapes.icosphere(3), mass="fem")
     assert not M.is_diagonal
