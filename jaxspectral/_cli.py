@@ -86,6 +86,12 @@ def _match(args) -> int:
             raise ValueError(f"{name} must be positive, got {value}")
     if args.refine == "zoomout" and args.k_final < args.k:
         raise ValueError(f"--k-final ({args.k_final}) must be >= -k ({args.k}) for ZoomOut")
+    if args.oversample is not None and not args.oversample >= 1.0:
+        raise ValueError(f"--oversample must be >= 1 (mesh B's basis size relative to A's); got {args.oversample}")
+    if args.out:
+        out_dir = os.path.dirname(os.path.abspath(args.out))
+        if not os.path.isdir(out_dir):
+            raise ValueError(f"--out {args.out!r}: directory {out_dir!r} does not exist")
     t0 = time.perf_counter()
     mesh_a = js.load_mesh(args.mesh_a, dtype=args.dtype)
     mesh_b = js.load_mesh(args.mesh_b, dtype=args.dtype)

@@ -8,7 +8,7 @@ for the spectral dimensions used here (k >= 20), beats a KD-tree on the CPU as w
 
 from __future__ import annotations
 
-from functools import partial
+from functools import cache, partial
 from typing import Any, Literal
 
 import jax
@@ -47,6 +47,13 @@ def nearest_neighbors(
     distances agree to ~1e-7 relative (ZoomOut on cat -> lion: error x1000 19.79 / 21.14 at k = 50 / 100 with
     float32 scores against 19.79 / 21.13 exact).
     """
+    if jnp.ndim(points) != 2 or jnp.ndim(queries) != 2 or points.shape[1] != queries.shape[1]:
+        raise ValueError(f"points (n1, d) and queries (n2, d) must be 2-D with the same d; got {jnp.shape(points)} "
+                         f"and {jnp.shape(queries)}")
+    if points.shape[0] == 0:
+        raise ValueError("points is empty: no nearest neighbour to find")
+    # the indices are piecewise constant in the inputs: no derivative flows (and the host callback has no JVP)
+    points, queries = jax.lax.stop_gradient(points), jax.lax.stop_gradient(queries)
     if score_dtype is not None:
         points, queries = points.astype(score_dtype), queries.astype(score_dtype)
     if method == "auto":
@@ -57,8 +64,13 @@ def nearest_neighbors(
     if method != "host":
         raise ValueError(f"unknown method {method!r}; expected 'auto', 'jax' or 'host'")
     out = jax.ShapeDtypeStruct(queries.shape[:1], jnp.int32)
-    return jax.pure_callback(partial(_host_nearest_neighbors, block=block), out, points, queries,
-                             vmap_method="sequential")
+    return jax.pure_callback(_host_nn_fn(block), out, points, queries, vmap_method="sequential")
+
+
+@cache
+def _host_nn_fn(block: int):
+    """One callable per block size: a new ``partial`` per call would make every eager call recompile."""
+    return partial(_host_nearest_neighbors, block=block)
 
 
 def _host_nearest_neighbors(points, queries, block: int) -> np.ndarray:
@@ -121,6 +133,14 @@ def p2p_to_fmap(
     With ``mass2`` the projection ``Phi2^T M2 Phi1[p2p_21]`` (exact for M2-orthonormal ``Phi2``); without it a
     least-squares fit ``argmin ||Phi2 C - Phi1[p2p_21]||`` (for subsampled or non-orthonormal bases).
     """
+    if not isinstance(p2p_21, jax.core.Tracer):
+        idx = np.asarray(p2p_21)
+        if idx.ndim != 1 or idx.shape[0] != evecs2.shape[0]:
+            raise ValueError(f"p2p_21 must have one entry per mesh-2 vertex ({evecs2.shape[0]},); got {idx.shape}")
+        bad = np.flatnonzero((idx < 0) | (idx >= evecs1.shape[0]))
+        if bad.size:
+            raise ValueError(f"p2p_21[{bad[0]}] = {idx[bad[0]]} is out of range for mesh 1 ({evecs1.shape[0]} "
+                             "vertices)")
     pulled = evecs1[p2p_21]
     if mass2 is not None:
         return evecs2.T @ (mass2 @ pulled)

@@ -46,12 +46,17 @@ __all__ = [
     "subsample_columns",
 ]
 
-_ZERO_RTOL = 1e-8
+def _zero_rtol(dtype) -> float:
+    """``1e-8`` in float64, ``1e3 eps`` (1.2e-4) in float32: a float32 Laplacian's rows do not sum to zero exactly,
+    so its zero eigenvalue is ~``eps32 * lambda_max`` (measured 5.3e-5 with ``lambda_max`` = 670 on a unit-area mesh,
+    8e-8 relative: above the float64 threshold)."""
+    return max(1e-8, 1e3 * float(jnp.finfo(dtype).eps))
 
 
 def nonzero_mask(evals: Float[Array, " k"]) -> Array:
-    """Boolean (k,) mask of the eigenvalues above ``1e-8 * max(evals)`` (not a nullspace eigenvalue)."""
-    return evals > _ZERO_RTOL * jnp.max(evals)
+    """Boolean (k,) mask of the eigenvalues above ``rtol * max(evals)``: not a nullspace eigenvalue. ``rtol`` is
+    ``1e-8`` in float64 and ``1.2e-4`` in float32 (round-off of the zero eigenvalue)."""
+    return evals > _zero_rtol(evals.dtype) * jnp.max(evals)
 
 
 def _first_nonzero(evals: Array) -> Array:

@@ -12,7 +12,7 @@ differentiable in the map and in the data, and every solver here is differentiab
 from __future__ import annotations
 
 import warnings
-from functools import partial
+from functools import lru_cache, partial
 from typing import Literal, NamedTuple
 
 import equinox as eqx
@@ -133,7 +133,12 @@ def laplacian_mask(
     if kind != "resolvent":
         raise ValueError(f"unknown mask {kind!r}; expected 'standard' or 'resolvent'")
     scale = jnp.maximum(jnp.max(jnp.abs(evals1)), jnp.max(jnp.abs(evals2)))
-    lg1, lg2 = (jnp.abs(evals1) / scale) ** gamma, (jnp.abs(evals2) / scale) ** gamma
+
+    def power(x):  # |x|^gamma with a zero (not NaN) derivative at a zero eigenvalue
+        t = jnp.abs(x) / scale
+        return jnp.where(t > 0, jnp.where(t > 0, t, 1.0) ** gamma, 0.0)
+
+    lg1, lg2 = power(evals1), power(evals2)
     re1, re2 = lg1 / (lg1**2 + 1), lg2 / (lg2**2 + 1)
     im1, im2 = 1 / (lg1**2 + 1), 1 / (lg2**2 + 1)
     return (re1[None, :] - re2[:, None]) ** 2 + (im1[None, :] - im2[:, None]) ** 2
@@ -229,6 +234,8 @@ def fit_fmap_closed_form(
     + w_lap diag(vec(mask))`` summed over both operator families with their weights. Cost O((k1 k2)^3 / 3):
     for 35 x 35 maps a 1225-unknown system, about 0.1 s on 2 cores. Differentiable by autodiff of the solves.
     """
+    if data.lap_mask is None and not _is_zero(w_lap):
+        raise ValueError("w_lap is non-zero but data.lap_mask is None: pass a laplacian_mask or w_lap=0")
     ops = []
     for w, X, Y in ((w_comm, data.ops1, data.ops2), (w_orient, data.orient1, data.orient2)):
         if X is None or Y is None or _is_zero(w):
@@ -288,7 +295,7 @@ def fit_fmap(
         (all terms are sums of squares).
     """
     weights = {"w_descr": 1.0} if weights is None else dict(weights)
-    if weights.get("w_l21"):
+    if not _is_zero(weights.get("w_l21", 0.0)):
         raise ValueError("the 2,1-norm term is not smooth: use fit_fmap_jaxopt(..., w_l21=...) (proximal gradient)")
     unknown = set(weights) - {"w_descr", "w_lap", "w_comm", "w_orient", "w_orth", "w_l21"}
     if unknown:
@@ -298,7 +305,7 @@ def fit_fmap(
     k1, k2 = data.A.shape[0], data.B.shape[0]
     C0 = jnp.zeros((k2, k1), data.A.dtype) if C0 is None else jnp.asarray(C0, data.A.dtype)
     # the terms present are static, their weights traced: one compiled solve per problem shape, reused
-    w = {key: jnp.asarray(val, data.A.dtype) for key, val in weights.items() if key != "w_l21" and val != 0}
+    w = {key: jnp.asarray(val, data.A.dtype) for key, val in weights.items() if key != "w_l21" and not _is_zero(val)}
     return _fit_impl(data, w, C0, solver, float(rtol), float(atol), int(max_steps))
 
 
@@ -363,30 +370,51 @@ def fit_fmap_jaxopt(
     """Minimise the energy with jaxopt (archived upstream; imported lazily here only): ``LBFGS`` for smooth
     energies, ``ProximalGradient`` with the group-lasso prox (columns as groups) when ``w_l21 > 0``.
     Differentiable by jaxopt's implicit differentiation."""
-    jaxopt = _jaxopt()
-    weights = {"w_descr": 1.0} if weights is None else dict(weights)
+    weights = {"w_descr": 1.0, **({} if weights is None else dict(weights))}  # fmap_energy's defaults
+    unknown = set(weights) - {"w_descr", "w_lap", "w_comm", "w_orient", "w_orth"}
+    if unknown:
+        raise ValueError(f"unknown weights {sorted(unknown)}; expected w_descr, w_lap, w_comm, w_orient, w_orth "
+                         "(the 2,1-norm weight is the w_l21 argument)")
     k1, k2 = data.A.shape[0], data.B.shape[0]
-    C0 = jnp.zeros((k2, k1), data.A.dtype) if C0 is None else C0
+    C0 = jnp.zeros((k2, k1), data.A.dtype) if C0 is None else jnp.asarray(C0, data.A.dtype)
+    # weights are traced arguments of module-level functions, so repeated calls reuse jaxopt's compiled loops and
+    # gradients with respect to the weights work; Python zeros drop their terms (static structure)
+    w = {key: jnp.asarray(val, data.A.dtype) for key, val in weights.items() if not _is_zero(val)}
+    kind = "lbfgs" if _is_zero(w_l21) else "proximal"
+    return _jaxopt_run(C0, jnp.asarray(w_l21, data.A.dtype), data, w, kind=kind, maxiter=int(maxiter), tol=float(tol))
 
-    def fn(C, args):
-        return fmap_energy(C, args, **weights)
 
+@partial(jax.jit, static_argnames=("kind", "maxiter", "tol"))
+def _jaxopt_run(C0, w_l21, data, w, *, kind, maxiter, tol):
+    """The jaxopt solve as one compiled program per problem shape (jaxopt's own loop would recompile per call)."""
+    solver = _jaxopt_solver(kind, maxiter, tol, C0.size)
+    if kind == "lbfgs":
+        return solver.run(C0, data, w).params
+    return solver.run(C0, w_l21, data, w).params
+
+
+def _jaxopt_energy(C: Array, data: FmapData, w: dict[str, Array]) -> Array:
+    return _weighted_energy(C, data, w)
+
+
+def _prox_columns(C: Array, lam: Array, scaling: float = 1.0) -> Array:
+    """Prox of ``lam * sum_j ||C[:, j]||``: shrink each column's norm by ``lam * scaling`` (group lasso)."""
+    nrm = jnp.sqrt(jnp.sum(C**2, axis=0, keepdims=True))
+    shrink = jnp.maximum(1.0 - lam * scaling / jnp.where(nrm > 0, nrm, 1.0), 0.0)
+    return C * shrink
+
+
+@lru_cache(maxsize=32)
+def _jaxopt_solver(kind: str, maxiter: int, tol: float, size: int):
+    """One jaxopt solver object per configuration (its compiled loops are cached on it)."""
+    jaxopt = _jaxopt()
     # implicit differentiation solves a linear system with the energy's Hessian: solve it tightly (jaxopt's
     # default CG tolerance, 1e-5, gives gradients good to only ~1e-4)
-    lin = partial(jaxopt.linear_solve.solve_cg, tol=1e-12, maxiter=10 * C0.size)
-    if w_l21 == 0:
-        solver = jaxopt.LBFGS(fun=fn, maxiter=maxiter, tol=tol, implicit_diff=True, implicit_diff_solve=lin)
-        return solver.run(C0, data).params
-
-    def prox_columns(C, lam, scaling=1.0):
-        # prox of lam * sum_j ||C[:, j]||: shrink each column's norm by lam * scaling
-        nrm = jnp.sqrt(jnp.sum(C**2, axis=0, keepdims=True))
-        shrink = jnp.maximum(1.0 - lam * scaling / jnp.where(nrm > 0, nrm, 1.0), 0.0)
-        return C * shrink
-
-    pg = jaxopt.ProximalGradient(fun=fn, prox=prox_columns, maxiter=maxiter, tol=tol, implicit_diff=True,
-                                 implicit_diff_solve=lin)
-    return pg.run(C0, w_l21, data).params
+    lin = partial(jaxopt.linear_solve.solve_cg, tol=1e-12, maxiter=10 * size)
+    if kind == "lbfgs":
+        return jaxopt.LBFGS(fun=_jaxopt_energy, maxiter=maxiter, tol=tol, implicit_diff=True, implicit_diff_solve=lin)
+    return jaxopt.ProximalGradient(fun=_jaxopt_energy, prox=_prox_columns, maxiter=maxiter, tol=tol,
+                                   implicit_diff=True, implicit_diff_solve=lin)
 
 
 def effective_weights(

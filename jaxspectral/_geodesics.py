@@ -43,7 +43,8 @@ def geodesic_distances(
     (unit icosphere(4): mean error 0.0100 vs 0.0128 rad) and closer to pyFM's heat geodesics on the cat (2.5% vs
     4.9% mean difference), so 3 is the default. The two sparse factorisations are computed once on the host
     (CHOLMOD when installed, else SciPy SuperLU) and applied to blocks of ``block`` sources. ``"dijkstra"``:
-    exact shortest paths along mesh edges (an upper bound of the geodesic distance).
+    exact shortest paths along mesh edges (an upper bound of the geodesic distance). On a mesh with several
+    connected components the distance to a vertex outside the source's component is ``inf`` (both methods).
     """
     sources = np.atleast_1d(np.asarray(sources, dtype=np.int64))
     n = mesh.n_vertices
@@ -77,6 +78,9 @@ def geodesic_distances(
         phi = poisson.solve(-div)[:, :b]
         phi = phi - phi[src, np.arange(b)][None, :]
         out[start : start + b] = np.maximum(phi.T, 0.0)
+    if mesh.topology.n_components > 1:  # the Poisson solution is arbitrary on the other components
+        labels = mesh.topology.component_labels
+        out[labels[sources][:, None] != labels[None, :]] = np.inf
     return out
 
 

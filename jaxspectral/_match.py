@@ -54,7 +54,12 @@ class MatchResult(NamedTuple):
 def _check_landmarks(landmarks, n1: int, n2: int) -> np.ndarray | None:
     if landmarks is None:
         return None
-    lm = np.asarray(landmarks, dtype=np.int64)
+    lm = np.asarray(landmarks)
+    if lm.size and not np.issubdtype(lm.dtype, np.integer):
+        if not np.all(np.isfinite(lm)) or np.any(lm != np.round(lm)):
+            raise ValueError(f"landmarks must be integer vertex indices; got {lm.dtype} values such as "
+                             f"{lm.ravel()[np.flatnonzero(lm.ravel() != np.round(lm.ravel()))[:1]]}")
+    lm = lm.astype(np.int64)
     if lm.ndim == 1:
         lm = np.stack([lm, lm], axis=1)
     if lm.ndim != 2 or lm.shape[1] != 2:
@@ -156,6 +161,14 @@ def match(
         raise ValueError(f"unknown solver {solver!r}; expected 'closed_form' or 'lbfgs'")
     if refine not in ("zoomout", "icp", None):
         raise ValueError(f"unknown refine {refine!r}; expected 'zoomout', 'icp' or None")
+    for name, val in (("k", k), ("k_final", k_final), ("n_descr", n_descr), ("k_descr", k_descr),
+                      ("subsample_step", subsample_step)):
+        if not isinstance(val, int | np.integer) or val < 1:
+            raise ValueError(f"{name} must be a positive int; got {val!r}")
+    if not oversample >= 1.0:
+        raise ValueError(f"oversample must be >= 1 (mesh 2's basis size relative to mesh 1's); got {oversample}")
+    if n_descr < subsample_step:
+        raise ValueError(f"n_descr = {n_descr} samples with subsample_step = {subsample_step} keep no descriptor")
     lm = _check_landmarks(landmarks, mesh1.n_vertices, mesh2.n_vertices)
     k_spec = max(zoomout_k2(k_final if refine == "zoomout" else k, oversample), k_descr, k)
     for mesh, name in ((mesh1, "mesh1"), (mesh2, "mesh2")):
@@ -164,6 +177,9 @@ def match(
     weights = tuple(float(x) for x in weights) + (0.0,) * (4 - len(weights))
     if len(weights) != 4:
         raise ValueError(f"weights must be (w_descr, w_lap, w_comm[, w_orient]); got {len(weights)} values")
+    if not weights[0] > 0 or any(not w >= 0 for w in weights):
+        raise ValueError(f"weights must be non-negative with w_descr > 0 (the descriptor term fixes the map's "
+                         f"scale); got {weights}")
     if descriptor not in ("wks", "hks"):
         raise ValueError(f"unknown descriptor {descriptor!r}; expected 'wks' or 'hks'")
     static = {"k_spec": k_spec, "k": k, "k_descr": k_descr, "kind": descriptor, "n_descr": n_descr,

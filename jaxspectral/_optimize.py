@@ -25,8 +25,8 @@ without re-implementing their loops, and their line searches need several eigens
 optax's. A pure ``(grads, state) -> (updates, state)`` function composes with ``jit`` and keeps one compilation.
 
 Eigensolver. Each step solves for the ``k + 1`` smallest pairs (the zero eigenvalue included; ``k`` pairs under
-the Dirichlet condition, which has none) with :func:`jaxspectral.eigsh`. ``method="lobpcg"`` (``"auto"`` above
-:data:`AUTO_LOBPCG_N` vertices) warm-starts from the previous step's whole LOBPCG block (``x0=``: eigenvectors
+the Dirichlet condition, which has none) with :func:`jaxspectral.eigsh`. ``method="lobpcg"`` (``"auto"`` on
+accelerators) warm-starts from the previous step's whole LOBPCG block (``x0=``: eigenvectors
 and guard columns, :attr:`jaxspectral.EigshInfo.block`) and uses a host
 factorisation of ``C + s M`` as preconditioner, refactorised every ``precond_every`` steps outside ``jit`` (the
 factor handle is a traced leaf: no recompilation). ``"shift_invert"`` and ``"dense"`` are cold solves.
@@ -344,9 +344,12 @@ class OptimizeResult(NamedTuple):
     compile_time: float
 
 
-#: ``method="auto"`` in :func:`optimize_shape`: SciPy shift-invert (cold) up to this many vertices on CPU, warm-started
-#: LOBPCG above (measured crossover on 2 CPU cores, ``benchmarks/bench_optimize.py``) and on accelerators.
-AUTO_LOBPCG_N = 8000
+#: ``method="auto"`` in :func:`optimize_shape`: SciPy shift-invert (cold) up to this many unknowns on CPU, warm-started
+#: LOBPCG above and on accelerators. With the CHOLMOD factor, shift-invert is faster at every size measured on 2 CPU
+#: cores (``python benchmarks/bench_optimize.py --full``: 16k vertices, k = 20, 478 ms against 1488 ms per step;
+#: it was the other way round with SciPy's SuperLU, when this threshold was 8000), so the CPU default is always
+#: shift-invert; the constant stays for users who want the crossover elsewhere.
+AUTO_LOBPCG_N = 10**9
 
 LossFn = Callable[..., tuple[Array, dict[str, Array]]]
 _BOUNDARIES = ("neumann", "dirichlet")
@@ -406,7 +409,8 @@ def optimize_shape(
         Adam step size (in the units of the coordinates).
     method : {"auto", "lobpcg", "shift_invert", "dense"}
         Eigensolver (see module docstring); ``"lobpcg"`` warm-starts from the previous eigenvectors;
-        ``"auto"``: shift-invert up to :data:`AUTO_LOBPCG_N` vertices (unknowns) on CPU, else LOBPCG.
+        ``"auto"``: shift-invert on CPU (up to :data:`AUTO_LOBPCG_N` unknowns: always, by default), LOBPCG on
+        accelerators.
     boundary : {"neumann", "dirichlet"}
         Boundary condition of the spectrum: the operators' natural (Neumann) one, or ``phi = 0`` on the boundary
         (interior problem of :func:`jaxspectral.dirichlet_laplacian`; needs a mesh with boundary).

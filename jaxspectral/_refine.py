@@ -63,7 +63,7 @@ def icp_refine(
         return nearest_neighbors(P1 @ C.T, P2, score_dtype=nn_dtype)
 
     def body(_, C):
-        return _orthogonalize(P2.T @ (mass2 @ P1[p2p(C)]))
+        return _orthogonalize(P2.T @ (mass2 @ P1[p2p(C)])).astype(C.dtype)
 
     C = jax.lax.fori_loop(0, n_iter, body, C0)
     return C, p2p(C)
@@ -125,19 +125,21 @@ def zoomout(
     wts = jnp.ones(k2_end, P1.dtype) if column_weights is None else column_weights
     sizes = jnp.asarray([zoomout_k2(k, oversample) for k in range(k_end + 1)])
 
-    def p2p(C):
+    def p2p(C, k_cur):
         # rows of C beyond the current k2 are zero: those coordinates of Phi1 C^T vanish and Phi2's add a
-        # constant per query, so the padded search equals the unpadded one
+        # constant per query, so the padded search equals the unpadded one. Adjoint: the columns of Phi2 C beyond
+        # the current k are zero, so Phi1's columns beyond k are masked too (they would shift every score)
         if adjoint:
-            return nearest_neighbors(P1 * wts[None, :], (P2 @ C) * wts[None, :], score_dtype=nn_dtype)
+            keep = (idx1 < k_cur).astype(P1.dtype)
+            return nearest_neighbors(P1 * (wts * keep)[None, :], (P2 @ C) * wts[None, :], score_dtype=nn_dtype)
         return nearest_neighbors((P1 @ C.T) * wts[None, :], P2 * wts[None, :], score_dtype=nn_dtype)
 
     def body(i, C):
         k_new = k1 + (i + 1) * step
         keep1 = (idx1 < k_new).astype(C.dtype)
         keep2 = (idx2 < sizes[k_new]).astype(C.dtype)
-        Cn = P2.T @ (mass2 @ P1[p2p(C)])
+        Cn = P2.T @ (mass2 @ P1[p2p(C, k_new - step)])
         return Cn * keep2[:, None] * keep1[None, :]
 
     C = jax.lax.fori_loop(0, (k_end - k1) // step, body, C)
-    return C, p2p(C)
+    return C, p2p(C, k_end)

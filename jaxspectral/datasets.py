@@ -1,6 +1,6 @@
 """Named example data, fetched on first use into a user cache (pooch), with checksums and an offline path.
 
-Files come from the example data of pyFM (MIT licence, Robin Magnet): the cat and lion scans, 10 landmark pairs
+Files come from the example data of pyFM (MIT licence, Robin Magnet): the cat and lion scans, 20 landmark pairs
 (``cat_index lion_index``, 0-based; the standard setting uses the first 5) and the approximate ground-truth map
 ``lion2cat`` (line ``i``: the cat vertex matching lion vertex ``i``).
 
@@ -86,8 +86,11 @@ def lion(**kwargs) -> Mesh:
 
 
 def cat_lion_landmarks(n: int = 5) -> np.ndarray:
-    """The first ``n`` (of 10) landmark pairs ``(cat_index, lion_index)``, int (n, 2)."""
-    return np.loadtxt(fetch("landmarks.txt"), dtype=np.int64)[:n]
+    """The first ``n`` (of 20) landmark pairs ``(cat_index, lion_index)``, int (n, 2)."""
+    lm = np.loadtxt(fetch("landmarks.txt"), dtype=np.int64)
+    if not 1 <= n <= len(lm):
+        raise ValueError(f"n must be in [1, {len(lm)}] (landmark pairs in the file); got {n}")
+    return lm[:n]
 
 
 def lion2cat() -> np.ndarray:

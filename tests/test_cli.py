@@ -122,7 +122,12 @@ def test_match_float32(pair_files, capsys):
                  "--refine", "icp", "--gt", str(d / "gt.txt"), "--out", str(out), *SMALL]) == 0
     text = capsys.readouterr().out
     assert "5 landmark pairs, float32" in text
-    assert all(e < 80 for e in _errors(text).values())
+    assert main(["match", str(d / "a.off"), str(d / "b.obj"), "--landmarks", str(d / "lm.txt"), "--refine", "icp",
+                 "--gt", str(d / "gt.txt"), *SMALL]) == 0
+    e64 = _errors(capsys.readouterr().out)
+    # float32 used to count the constant eigenpair (lambda_0 ~ 5e-5) as non-zero: WKS, hence the map, 20x worse
+    for key, err in _errors(text).items():
+        assert err <= 1.2 * e64[key] + 1.0, (key, err, e64[key])
     assert np.loadtxt(out, dtype=int).shape == gt.shape
     assert jax.config.jax_enable_x64  # main() restores the caller's precision setting
 
@@ -155,6 +160,8 @@ def test_match_bad_inputs(pair_files, capsys, tmp_path):
     bad.write_text("0\n1\n")
     fails([a, b, "--gt", str(bad)], "has 2 lines; expected one per vertex of B (642)")
     fails([a, b, "-k", "0"], "-k must be positive")
+    fails([a, b, "--oversample", "0"], "--oversample must be >= 1")
+    fails([a, b, "--out", str(tmp_path / "nowhere" / "p.txt")], "does not exist")
     fails([a, b, "-k", "30", "--k-final", "20"], "--k-final (20) must be >= -k (30)")
     fails([a, b, "--k-descr", "200"], "200 eigenpairs needed (max of -k, --k-final, --k-descr) but A has only 162")
 

@@ -220,7 +220,119 @@ def test_match_bad_inputs():
         js.match(m1, m2, landmarks=np.zeros((2, 3), int))
 
 
+def test_match_validates_parameters():
+    m1, m2, _ = _pair()
+    for kw, msg in ((dict(n_descr=0), "n_descr must be a positive int"), (dict(k=0), "k must be a positive int"),
+                    (dict(weights=(0.0, 0.0, 0.0)), "w_descr > 0"), (dict(oversample=0.5), "oversample must be >= 1"),
+                    (dict(n_descr=3), "keep no descriptor"),
+                    (dict(landmarks=np.array([[0.7, 1.0]])), "landmarks must be integer vertex indices")):
+        with pytest.raises(ValueError, match=msg):
+            js.match(m1, m2, **kw)
+
+
+def test_zoomout_adjoint_padded_search_equals_unpadded():
+    """The adjoint search (Phi2 C against Phi1) must ignore Phi1's columns beyond the current size."""
+    from jaxspectral._conversions import nearest_neighbors
+
+    m1, m2 = js.shapes.ellipsoid(2), js.shapes.ellipsoid(2, radii=(1.0, 0.75, 0.5))
+    _, U1 = js.spectrum(m1, 30)
+    _, U2 = js.spectrum(m2, 30)
+    M2 = js.laplacian(m2)[1]
+    C0 = js.p2p_to_fmap(js.fmap_to_p2p(jnp.eye(10), U1, U2), U1[:, :10], U2[:, :10], M2)
+    for adjoint in (False, True):
+        C, _ = js.zoomout(C0, U1, U2, M2, k_end=20, step=10, adjoint=adjoint)
+        p = nearest_neighbors(U1[:, :10], U2[:, :10] @ C0) if adjoint else nearest_neighbors(U1[:, :10] @ C0.T,
+                                                                                             U2[:, :10])
+        np.testing.assert_allclose(C, U2[:, :20].T @ (M2 @ U1[p, :20]), atol=1e-12)
+
+
+def test_gradients_through_refinement_on_every_backend():
+    """Nearest-neighbour indices carry no derivative: the host search must not break gradients (CPU)."""
+    m1, m2, _ = _pair()
+    _, U1 = js.spectrum(m1, 12)
+    _, U2 = js.spectrum(m2, 12)
+    M2 = js.laplacian(m2)[1]
+    C0 = jnp.eye(8)
+    g = jax.grad(lambda u: jnp.sum(js.zoomout(C0, u, U2, M2, k_end=12)[0] ** 2))(U1)
+    assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.abs(g).max()) > 0
+    g = jax.grad(lambda u: jnp.sum(js.icp_refine(C0, u, U2, M2, n_iter=2)[0] ** 2))(U1)
+    assert bool(jnp.all(jnp.isfinite(g)))
+    C, _ = js.icp_refine(C0.astype(jnp.float32), U1, U2, M2, n_iter=2)  # mixed precision
+    assert C.dtype == jnp.float32
+
+
+def test_conversion_errors():
+    m1, m2, _ = _pair()
+    _, U1 = js.spectrum(m1, 6)
+    _, U2 = js.spectrum(m2, 6)
+    bad = np.zeros(m2.n_vertices, int)
+    bad[3] = m1.n_vertices + 5
+    with pytest.raises(ValueError, match=r"p2p_21\[3\] = 647 is out of range for mesh 1"):
+        js.p2p_to_fmap(bad, U1, U2)
+    with pytest.raises(ValueError, match="same d"):
+        js.nearest_neighbors(U1[:, :3], U2[:, :4])
+    with pytest.raises(ValueError, match="points is empty"):
+        js.nearest_neighbors(U1[:0], U2)
+    data = _random_data()._replace(lap_mask=None)
+    with pytest.raises(ValueError, match="lap_mask is None"):
+        js.fit_fmap_closed_form(data, 1.0, 0.1)
+
+
+def test_weight_gradients_and_no_recompilation():
+    """d C / d w_lap: fit_fmap under jit and fit_fmap_jaxopt agree with the closed form's autodiff; repeated
+    jaxopt calls reuse their compiled loops."""
+    data = _random_data()
+
+    def loss(fit):
+        return lambda w: jnp.sum(fit(w) ** 3)
+
+    g_cf = jax.grad(loss(lambda w: js.fit_fmap_closed_form(data, 1.0, w)))(0.05)
+    g_ox = jax.jit(jax.grad(loss(lambda w: js.fit_fmap(data, {"w_descr": 1.0, "w_lap": w}, rtol=1e-12,
+                                                        atol=1e-14))))(0.05)
+    g_jo = jax.grad(loss(lambda w: js.fit_fmap_jaxopt(data, {"w_descr": 1.0, "w_lap": w}, tol=1e-12)))(0.05)
+    np.testing.assert_allclose(g_ox, g_cf, rtol=1e-5)
+    np.testing.assert_allclose(g_jo, g_cf, rtol=1e-5)
+    w = {"w_descr": 1.0, "w_lap": 0.05}
+    js.fit_fmap_jaxopt(data, w)
+    with jax.log_compiles():
+        import logging
+
+        records = []
+        handler = logging.Handler()
+        handler.emit = records.append
+        logger = logging.getLogger("jax")
+        logger.addHandler(handler)
+        try:
+            js.fit_fmap_jaxopt(data, {"w_descr": 1.0, "w_lap": 0.07})
+        finally:
+            logger.removeHandler(handler)
+    assert not [r for r in records if "Compiling" in r.getMessage()], [r.getMessage() for r in records]
+
+
+def test_resolvent_mask_gradient_at_zero_eigenvalue():
+    ev1, ev2 = jnp.array([0.0, 1.0, 2.5]), jnp.array([0.0, 1.2, 2.0])
+    g = jax.grad(lambda e: jnp.sum(js.laplacian_mask(e, ev2, "resolvent")))(ev1)
+    assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_nonzero_mask_float32_zero_mode():
+    """A float32 Laplacian's zero eigenvalue sits at ~eps32 * lambda_max (measured 5.3e-5 of 670)."""
+    ev = jnp.array([5.3e-5, 14.1, 30.0, 670.0], jnp.float32)
+    assert js.nonzero_mask(ev).tolist() == [False, True, True, True]
+    assert js.nonzero_mask(ev.astype(jnp.float64)).tolist() == [True, True, True, True]
+
+
 # -- geodesics and evaluation ---------------------------------------------------------------------------------------
+
+
+def test_geodesics_several_components_are_infinite_across():
+    a = js.shapes.icosphere(2)
+    v = np.asarray(a.vertices)
+    two = js.Mesh(np.concatenate([v, v + 3.0]), np.concatenate([np.asarray(a.faces), np.asarray(a.faces) + len(v)]))
+    for method in ("heat", "dijkstra"):
+        D = js.geodesic_distances(two, [0, len(v)], method=method)
+        assert np.all(np.isinf(D[0, len(v):])) and np.all(np.isfinite(D[0, :len(v)]))
+        assert np.all(np.isinf(D[1, :len(v)])) and np.all(np.isfinite(D[1, len(v):]))
 
 
 def test_heat_geodesics_on_sphere():
