@@ -82,39 +82,59 @@ def orientation_operators(
     rot = jnp.cross(nrm[:, :, None], gd, axisa=1, axisb=1, axisc=1)  # n x grad d, (m, 3, p)
     Q = jnp.einsum("mdp,mcd->mcp", rot, basis) * (area / 3.0)[:, None, None]  # (m, 3 corners c', p)
     Psi = jnp.sum(evecs[faces], axis=1)  # (m, k)
-    # per vertex, the (face, corner) slots where it sits (host, static), padded to the largest valence
-    fidx, cidx, valid = _vertex_face_slots(np.asarray(mesh.topology.faces), n)
+    # per vertex, the (face, corner) slots where it sits (host, static): the first _SLOTS dense (padded), the rare
+    # overflow of high-valence vertices as a COO list (padding to the largest valence, 22 on the cat, did 3.7x the
+    # work of the mean valence 6)
+    fidx, cidx, valid, (of, oc, ov) = _vertex_face_slots(np.asarray(mesh.topology.faces), n, _SLOTS)
     Psi_v = jnp.where(valid[:, :, None], Psi[fidx], 0.0)  # (n, S, k)
+    Psi_o = Psi[of]  # (o, k)
     pad = (-p) % chunk
     Q_v = jnp.pad(jnp.where(valid[:, :, None], Q[fidx, cidx], 0.0), ((0, 0), (0, 0), (0, pad)))  # (n, S, p+pad)
     Q_v = jnp.moveaxis(Q_v.reshape(n, Q_v.shape[1], -1, chunk), 2, 0)  # (chunks, n, S, chunk)
+    Q_o = jnp.pad(Q[of, oc], ((0, 0), (0, pad)))  # (o, p+pad)
+    Q_o = jnp.moveaxis(Q_o.reshape(Q_o.shape[0], (p + pad) // chunk, chunk), 1, 0)  # (chunks, o, chunk)
+    k = evecs.shape[1]
+    # a materialised (k, n) transpose: XLA's CPU dot contracting the leading dimension of both operands (evecs.T @ R
+    # folded into one dot) is slower than this plain row-major product
+    evecs_t = jax.lax.optimization_barrier(evecs.T)
 
-    def one(q):  # (n, S, chunk) -> (chunk, k, k)
-        R = jnp.einsum("nsp,nsk->npk", q, Psi_v)
-        k = evecs.shape[1]
+    def one(qs):  # (n, S, chunk), (o, chunk) -> (chunk, k, k)
+        q, qo = qs
+        R = jax.ops.segment_sum(qo[:, :, None] * Psi_o[:, None, :], ov, num_segments=n)  # (n, chunk, k)
+        for slot in range(q.shape[1]):  # unrolled outer products: faster than the batched einsum on the CPU
+            R = R + q[:, slot, :, None] * Psi_v[:, slot, None, :]
         # out[p, k', l] = sum_n evecs[n, l] R[n, p, k'] as one plain matrix product (an einsum with this output
         # layout is 4x slower on the CPU)
-        return (evecs.T @ R.reshape(n, -1)).reshape(k, chunk, k).transpose(1, 2, 0)
+        return (evecs_t @ R.reshape(n, -1)).reshape(k, chunk, k).transpose(1, 2, 0)
 
-    return jax.lax.map(one, Q_v).reshape(-1, evecs.shape[1], evecs.shape[1])[:p]
+    return jax.lax.map(one, (Q_v, Q_o)).reshape(-1, k, k)[:p]
 
 
-def _vertex_face_slots(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(n, S) face index, corner index and validity of each vertex's incident (face, corner) pairs."""
+#: Dense per-vertex (face, corner) slots of :func:`orientation_operators`; corners beyond go to a COO list (0.4% of
+#: the cat's corners, largest valence 22).
+_SLOTS = 8
+
+
+def _vertex_face_slots(faces: np.ndarray, n: int, width: int | None = None):
+    """(n, S) face index, corner index and validity of each vertex's first ``S = min(width, max valence)``
+    incident (face, corner) pairs, and the remaining pairs as (face, corner, vertex) arrays."""
     flat = faces.reshape(-1)
     order = np.argsort(flat, kind="stable")
     counts = np.bincount(flat, minlength=n)
-    width = max(int(counts.max()), 1)
+    width = max(int(counts.max()), 1) if width is None else max(min(int(width), int(counts.max())), 1)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     verts = flat[order]
     slot = np.arange(flat.size) - starts[verts]
+    dense = slot < width
     fidx = np.zeros((n, width), np.int32)
     cidx = np.zeros((n, width), np.int32)
     valid = np.zeros((n, width), bool)
-    fidx[verts, slot] = order // 3
-    cidx[verts, slot] = order % 3
-    valid[verts, slot] = 1.0
-    return fidx, cidx, valid
+    fidx[verts[dense], slot[dense]] = order[dense] // 3
+    cidx[verts[dense], slot[dense]] = order[dense] % 3
+    valid[verts[dense], slot[dense]] = True
+    rest = order[~dense]
+    overflow = ((rest // 3).astype(np.int32), (rest % 3).astype(np.int32), verts[~dense].astype(np.int32))
+    return fidx, cidx, valid, overflow
 
 
 @partial(jax.jit, static_argnames=("kind",))

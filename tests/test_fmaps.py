@@ -87,6 +87,48 @@ def test_orientation_operators_flip_sign_under_reflection():
     assert float(js.fmap_energy(eye, data_rev, 0.0, w_orient=1.0)) < 1e-20 * scale**2
 
 
+def _orientation_reference(v, f, d, evecs):
+    """Per descriptor, the sparse vertex operator of pyFM's orientation term (per-face gradients, 1/3 corner
+    weights), projected on the basis."""
+    import scipy.sparse as sp
+
+    v1, v2, v3 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    nrm = np.cross(v2 - v1, v3 - v1)
+    area2 = np.linalg.norm(nrm, axis=1)
+    nrm = nrm / area2[:, None]
+    J1, J2, J3 = np.cross(nrm, v3 - v2) / 2, np.cross(nrm, v1 - v3) / 2, np.cross(nrm, v2 - v1) / 2
+    n, out = len(v), []
+    rows, cols = np.concatenate([f[:, 0], f[:, 1], f[:, 2]]), np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    for p in range(d.shape[1]):
+        g = (J1 * d[f[:, 0], p, None] + J2 * d[f[:, 1], p, None] + J3 * d[f[:, 2], p, None]) / (area2[:, None] / 2)
+        rot = np.cross(nrm, g)
+        dots = [np.einsum("ij,ij->i", a, rot) for a in (J1, J2, J3)]
+        Sij = np.concatenate([dots[1], dots[2], dots[0]]) / 3
+        Sji = np.concatenate(dots) / 3
+        W = sp.coo_matrix((np.concatenate([Sij, Sji, -Sij, -Sji]),
+                           (np.concatenate([rows, cols, rows, cols]), np.concatenate([cols, rows, rows, cols]))),
+                          shape=(n, n)).tocsr()
+        out.append(evecs.T @ (W @ evecs))
+    return np.stack(out)
+
+
+def test_orientation_operators_match_per_face_reference():
+    """A fan with a 14-valent apex (corner slots beyond the dense 8 take the overflow path) plus a sphere."""
+    rim = 14
+    ang = 2 * np.pi * np.arange(rim) / rim
+    v = np.concatenate([[[0.0, 0.0, 0.3]], np.stack([np.cos(ang), np.sin(ang), 0.1 * np.cos(3 * ang)], 1),
+                        np.stack([2 * np.cos(ang + 0.2), 2 * np.sin(ang + 0.2), np.zeros(rim)], 1)])
+    f = [[0, 1 + i, 1 + (i + 1) % rim] for i in range(rim)]
+    f += [[1 + i, 1 + rim + i, 1 + (i + 1) % rim] for i in range(rim)]
+    f += [[1 + (i + 1) % rim, 1 + rim + i, 1 + rim + (i + 1) % rim] for i in range(rim)]
+    for mesh in (js.Mesh(v, np.array(f)), js.shapes.ellipsoid(1)):
+        _, U = js.spectrum(mesh, 6, method="dense")
+        d = jnp.asarray(np.random.default_rng(0).standard_normal((mesh.n_vertices, 5)))
+        G = js.orientation_operators(mesh, d, U, js.laplacian(mesh)[1], chunk=2)
+        R = _orientation_reference(np.asarray(mesh.vertices), np.asarray(mesh.faces), np.asarray(d), np.asarray(U))
+        np.testing.assert_allclose(G, R, atol=1e-13 * np.abs(R).max())
+
+
 def test_commutativity_and_orthonormality_terms_solve():
     data = _random_data()
     w = {"w_descr": 1.0, "w_lap": 0.01, "w_comm": 0.01, "w_orth": 0.1}
