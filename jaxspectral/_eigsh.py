@@ -363,7 +363,7 @@ def eigsh(
     if x0 is not None:
         if jnp.ndim(x0) != 2 or jnp.shape(x0)[0] != C.shape[0]:
             raise ValueError(f"x0 must be an (n, b) block with n = {C.shape[0]} rows; got shape {jnp.shape(x0)}")
-        if not isinstance(x0, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x0))):
+        if not isinstance(x0, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x0))):  # reduced on device
             raise ValueError("x0 has non-finite entries")
     if isinstance(preconditioner, types.FunctionType | functools.partial):
         preconditioner = jax.tree_util.Partial(preconditioner)  # plain functions become static pytree nodes

@@ -167,8 +167,6 @@ def match(
             raise ValueError(f"{name} must be a positive int; got {val!r}")
     if not oversample >= 1.0:
         raise ValueError(f"oversample must be >= 1 (mesh 2's basis size relative to mesh 1's); got {oversample}")
-    if n_descr < subsample_step:
-        raise ValueError(f"n_descr = {n_descr} samples with subsample_step = {subsample_step} keep no descriptor")
     lm = _check_landmarks(landmarks, mesh1.n_vertices, mesh2.n_vertices)
     k_spec = max(zoomout_k2(k_final if refine == "zoomout" else k, oversample), k_descr, k)
     for mesh, name in ((mesh1, "mesh1"), (mesh2, "mesh2")):

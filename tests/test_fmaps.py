@@ -266,7 +266,6 @@ def test_match_validates_parameters():
     m1, m2, _ = _pair()
     for kw, msg in ((dict(n_descr=0), "n_descr must be a positive int"), (dict(k=0), "k must be a positive int"),
                     (dict(weights=(0.0, 0.0, 0.0)), "w_descr > 0"), (dict(oversample=0.5), "oversample must be >= 1"),
-                    (dict(n_descr=3), "keep no descriptor"),
                     (dict(landmarks=np.array([[0.7, 1.0]])), "landmarks must be integer vertex indices")):
         with pytest.raises(ValueError, match=msg):
             js.match(m1, m2, **kw)
