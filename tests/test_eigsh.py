@@ -139,6 +139,14 @@ def test_bad_arguments():
         js.eigsh(C, M, 4, method="lobpcg", x0=jnp.full((42, 14), jnp.nan))
 
 
+def test_lobpcg_under_jit_on_accelerator_needs_a_preconditioner(monkeypatch):
+    """Simulated accelerator: the default AMG hierarchy needs concrete matrices, so a traced call must say so."""
+    C, M = js.laplacian(js.shapes.icosphere(3))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    with pytest.raises(ValueError, match="AMGPreconditioner.build"):
+        jax.jit(lambda C, M: js.eigsh(C, M, 6, method="lobpcg"))(C, M)
+
+
 def test_lobpcg_small_problem_clamps_guard():
     """n = 42, k = 10: the default 10 guard columns would need 3 b = 60 > n; fewer are used."""
     C, M = js.laplacian(js.shapes.icosphere(1))
