@@ -20,7 +20,9 @@ k = 50 and k = 100. Variants (``--variants``, any of):
 * ``lapreg:A`` / ``lapreg_abs:A``: every projected map damped by Laplacian commutativity (as in Ren et al. 2021's
   discrete solver): ``C_ij <- C_ij / (1 + A d_ij)``, the closed-form minimiser of ``||C - C_proj||^2 + A sum d_ij
   C_ij^2``, with ``d_ij = ((lambda2_i - lambda1_j) / (lambda2_i + lambda1_j))^2`` (``lapreg``, relative) or
-  ``(lambda2_i - lambda1_j)^2 / lambda1_k^2`` (``lapreg_abs``, k the current size).
+  ``(lambda2_i - lambda1_j)^2 / lambda1_k^2`` (``lapreg_abs``, k the current size);
+* ``ortho``: every projected map replaced by its closest semi-orthogonal matrix (``U V^T`` of its SVD: ICP's
+  Procrustes step inside ZoomOut).
 
 Command: ``python benchmarks/bench_zoomout_variants.py`` (results in ``benchmarks/results/zoomout_variants.json``).
 """
@@ -49,7 +51,7 @@ from jaxspectral._conversions import _host_nearest_neighbors  # noqa: E402
 DEFAULT = ["base", "descr:0.3", "descr:0.5", "descr:1", "descr_scaled:0.5", "descr_scaled:1", "descr_scaled:2",
            "spectral_weight:0.25", "spectral_weight:-0.25", "adjoint:0.5", "pin", "sinkhorn:0.03", "sinkhorn:0.1",
            "sinkhorn:0.3", "sinkhorn:1", "sinkhorn_hard:1", "lapreg:0.3", "lapreg:1", "lapreg:3", "lapreg:10",
-           "lapreg_abs:1", "lapreg_abs:10", "lapreg_abs:100"]
+           "lapreg_abs:1", "lapreg_abs:10", "lapreg_abs:100", "ortho"]
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -110,7 +112,7 @@ def main(argv: list[str] | None = None) -> dict:
         return idx[np.arange(len(idx)), np.argmax(plan, 1)], idx, plan
 
     def zoomout(descr=0.0, descr_scaled=False, power=0.0, adjoint=0.0, pin=False, sink=0.0, sink_soft=True, lapreg=0.0,
-                lap_abs=False):
+                lap_abs=False, ortho=False):
         C, out = C0.copy(), {}
         for k in range(C0.shape[1], k_end + 1):
             kk2 = k2of(k)
@@ -142,6 +144,9 @@ def main(argv: list[str] | None = None) -> dict:
                 l1, l2 = ev1[: k + 1][None, :], ev2[: k2of(k + 1)][:, None]
                 dij = (l2 - l1) ** 2 / (ev1[k] ** 2 if lap_abs else (l2 + l1 + ev1[1]) ** 2)
                 C = C / (1.0 + lapreg * dij)
+            if k < k_end and ortho:
+                u, _, vt = np.linalg.svd(C, full_matrices=False)
+                C = u @ vt
         return out
 
     rows = {"fitted": {"fit": err(r.p2p_fit)}}
@@ -151,7 +156,8 @@ def main(argv: list[str] | None = None) -> dict:
         kw = {"base": {}, "descr": {"descr": x}, "descr_scaled": {"descr": x, "descr_scaled": True},
               "spectral_weight": {"power": x}, "adjoint": {"adjoint": x}, "pin": {"pin": True},
               "sinkhorn": {"sink": x}, "sinkhorn_hard": {"sink": x, "sink_soft": False},
-              "lapreg": {"lapreg": x}, "lapreg_abs": {"lapreg": x, "lap_abs": True}}.get(name)
+              "lapreg": {"lapreg": x}, "lapreg_abs": {"lapreg": x, "lap_abs": True},
+              "ortho": {"ortho": True}}.get(name)
         if kw is None:
             sys.exit(f"unknown variant {v!r}")
         t0 = time.perf_counter()
