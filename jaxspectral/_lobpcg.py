@@ -145,7 +145,11 @@ def _sym_ell(pattern: SparsityPattern) -> tuple[np.ndarray, np.ndarray, np.ndarr
     rows = np.concatenate([pattern.rows, pattern.cols])
     cols = np.concatenate([pattern.cols, pattern.rows])
     entry = np.concatenate([np.arange(p), np.arange(p)])
-    nbr, slot_entry, rest = _ell_arrays(rows, cols, pattern.n)
+    # ELL width: mean degree + 2 (8 on a typical triangle mesh), the longer rows' extra entries in the COO
+    # remainder; padding to the largest degree (22 on the cat) made the product 2.7x slower (6.1 vs 2.3 ms, b = 120)
+    deg = np.bincount(rows, minlength=pattern.n)
+    cap = max(int(np.ceil(deg.mean())) + 2, 4) if deg.size else 4
+    nbr, slot_entry, rest = _ell_arrays(rows, cols, pattern.n, width_cap=cap)
     slot = np.where(slot_entry >= 0, entry[np.maximum(slot_entry, 0)], p).astype(np.int32)
     return nbr, slot, rows[rest].astype(np.int32), cols[rest].astype(np.int32), entry[rest].astype(np.int32)
 
