@@ -350,8 +350,8 @@ def main(argv: list[str] | None = None) -> dict:
         acceptance[r["mesh"]] = {
             "ours_si_le_reference": rr.get("ours_si", float("inf")) <= 1.0,
             "best_ours": r.get("best_ours"), "best_ours_le_reference": r.get("best_ours_over_reference", 9) <= 1.0,
-            "warm_ge_3x_cold": max(r.get("warm_speedup_over_cold", 0.0), r.get("warm_block_speedup_over_cold", 0.0))
-            >= 3.0,
+            "warm_ge_3x_cold": r.get("warm_speedup_over_cold", 0.0) >= 3.0,
+            "warm_block_ge_3x_cold": r.get("warm_block_speedup_over_cold", 0.0) >= 3.0,
             "grads_agree_1e-6": all(d <= 1e-6 for m, d in r["grad_rel_diff_vs_reference"].items()
                                     if "trunc" not in m and m != "dense_autodiff"),
         }

@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> dict:
     emb_norm = np.sqrt(np.mean(np.sum(U2[:, :60] ** 2, 1)))
 
     def k2of(k):
-        return max(k, int(round(o * k)))
+        return js.zoomout_k2(k, o)
 
     m1 = np.asarray(js.laplacian(cat.replace(vertices=cat.vertices / jnp.sqrt(cat.total_area)))[1].diag)
     a_marg, b_marg = m2 / m2.sum(), m1 / m1.sum()

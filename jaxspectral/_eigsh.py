@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import functools
 import hashlib
-import types
 from collections import OrderedDict
 from typing import Any, Literal, NamedTuple
 
@@ -19,6 +18,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from ._eigvjp import attach_vjp
 from ._factor import factorize_spd
+from ._lobpcg import as_pytree_callable, block_size, lobpcg
 from ._mesh import Mesh
 from ._operators import MassType, laplacian
 from ._sparse import SparsityPattern, SymmetricSparse
@@ -137,10 +137,9 @@ def _scipy_eigsh(cp, mp, k, sigma, cd, co, md, mo):
     Cs = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
     Ms = _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
     v0 = np.ones(cp.n) + np.linspace(0.0, 1.0, cp.n)  # deterministic start vector
-    opinv = None
-    if sigma < 0:  # C - sigma M is positive definite: a Cholesky factor (CHOLMOD when installed) beats SciPy's LU
-        # (SuperLU with COLAMD), whose single-vector solves are ~2-3x slower on mesh Laplacians
-        opinv = factorize_spd(Cs - sigma * Ms).as_linear_operator()
+    # sigma < 0 (checked by eigsh): C - sigma M is positive definite, and a Cholesky factor (CHOLMOD when installed)
+    # beats SciPy's LU (SuperLU with COLAMD), whose single-vector solves are ~2-3x slower on mesh Laplacians
+    opinv = factorize_spd(Cs - sigma * Ms).as_linear_operator()
     w, U = scipy.sparse.linalg.eigsh(Cs.tocsc(), k=k, M=Ms.tocsc(), sigma=sigma, which="LM", v0=v0, OPinv=opinv)
     order = np.argsort(w)
     return w[order].astype(cd.dtype), U[:, order].astype(cd.dtype)
@@ -242,6 +241,8 @@ def _check_args(C: Any, M: Any, k: Any, method: str) -> None:
     if concrete:
         for name, arr in (("stiffness diagonal", C.diag), ("stiffness off-diagonal", C.offdiag),
                           ("mass diagonal", M.diag), ("mass off-diagonal", M.offdiag)):
+            if bool(jnp.all(jnp.isfinite(arr))):  # reduced on the device; the host copy only to name the entry
+                continue
             a = np.asarray(arr)
             bad = np.flatnonzero(~np.isfinite(a))
             if bad.size:
@@ -365,8 +366,7 @@ def eigsh(
             raise ValueError(f"x0 must be an (n, b) block with n = {C.shape[0]} rows; got shape {jnp.shape(x0)}")
         if not isinstance(x0, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(x0))):  # reduced on device
             raise ValueError("x0 has non-finite entries")
-    if isinstance(preconditioner, types.FunctionType | functools.partial):
-        preconditioner = jax.tree_util.Partial(preconditioner)  # plain functions become static pytree nodes
+    preconditioner = as_pytree_callable(preconditioner)
     if chosen == "lobpcg" and preconditioner is None and jax.default_backend() != "cpu":
         # the AMG hierarchy is built on the host from concrete values, so outside the compiled solve
         if any(isinstance(x, jax.core.Tracer) for x in (C.diag, C.offdiag, M.diag, M.offdiag)):
@@ -399,12 +399,9 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
         evals, evecs = _shift_invert(Cs, Ms, k, sigma)
         vjp_prec, aux = _host_shifted_solve, (Cs, Ms, shift)
     else:
-        from ._lobpcg import guard_size, lobpcg
-
         if preconditioner is None:
             preconditioner = default_preconditioner(Cs, Ms, shift)
-        b = k + (guard_size(k) if guard is None else int(guard))
-        b = max(k, min(b, n // 3))  # LOBPCG needs 3 b <= n: fewer guard columns on small problems
+        b = block_size(k, n, guard)
         if x0 is None:
             x0 = jax.random.normal(jax.random.key(0), (n, b), dtype)
         elif x0.shape[1] < b:

@@ -25,6 +25,7 @@ from jaxtyping import Array, Float
 from ._geometry import face_normals
 from ._mesh import Mesh
 from ._operators import _gradient_basis
+from ._precond import _ell_arrays
 from ._sparse import SymmetricSparse
 
 __all__ = [
@@ -82,10 +83,10 @@ def orientation_operators(
     rot = jnp.cross(nrm[:, :, None], gd, axisa=1, axisb=1, axisc=1)  # n x grad d, (m, 3, p)
     Q = jnp.einsum("mdp,mcd->mcp", rot, basis) * (area / 3.0)[:, None, None]  # (m, 3 corners c', p)
     Psi = jnp.sum(evecs[faces], axis=1)  # (m, k)
-    # per vertex, the (face, corner) slots where it sits (host, static): the first _SLOTS dense (padded), the rare
+    # per vertex, the (face, corner) slots where it sits (host, static): the first few dense (padded), the rare
     # overflow of high-valence vertices as a COO list (padding to the largest valence, 22 on the cat, did 3.7x the
     # work of the mean valence 6)
-    fidx, cidx, valid, (of, oc, ov) = _vertex_face_slots(np.asarray(mesh.topology.faces), n, _SLOTS)
+    fidx, cidx, valid, (of, oc, ov) = _vertex_face_slots(np.asarray(mesh.topology.faces), n)
     Psi_v = jnp.where(valid[:, :, None], Psi[fidx], 0.0)  # (n, S, k)
     Psi_o = Psi[of]  # (o, k)
     pad = (-p) % chunk
@@ -110,31 +111,16 @@ def orientation_operators(
     return jax.lax.map(one, (Q_v, Q_o)).reshape(-1, k, k)[:p]
 
 
-#: Dense per-vertex (face, corner) slots of :func:`orientation_operators`; corners beyond go to a COO list (0.4% of
-#: the cat's corners, largest valence 22).
-_SLOTS = 8
-
-
-def _vertex_face_slots(faces: np.ndarray, n: int, width: int | None = None):
-    """(n, S) face index, corner index and validity of each vertex's first ``S = min(width, max valence)``
-    incident (face, corner) pairs, and the remaining pairs as (face, corner, vertex) arrays."""
+def _vertex_face_slots(faces: np.ndarray, n: int):
+    """(n, S) face index, corner index and validity of each vertex's first ``S`` incident (face, corner) pairs (the
+    ELL layout of :func:`jaxspectral._precond._ell_arrays`: ``S`` = mean valence + 2), and the remaining pairs as
+    (face, corner, vertex) arrays."""
     flat = faces.reshape(-1)
-    order = np.argsort(flat, kind="stable")
-    counts = np.bincount(flat, minlength=n)
-    width = max(int(counts.max()), 1) if width is None else max(min(int(width), int(counts.max())), 1)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    verts = flat[order]
-    slot = np.arange(flat.size) - starts[verts]
-    dense = slot < width
-    fidx = np.zeros((n, width), np.int32)
-    cidx = np.zeros((n, width), np.int32)
-    valid = np.zeros((n, width), bool)
-    fidx[verts[dense], slot[dense]] = order[dense] // 3
-    cidx[verts[dense], slot[dense]] = order[dense] % 3
-    valid[verts[dense], slot[dense]] = True
-    rest = order[~dense]
-    overflow = ((rest // 3).astype(np.int32), (rest % 3).astype(np.int32), verts[~dense].astype(np.int32))
-    return fidx, cidx, valid, overflow
+    _, slot_entry, rest = _ell_arrays(flat, np.arange(flat.size), n)
+    valid = slot_entry >= 0
+    entry = np.where(valid, slot_entry, 0)
+    overflow = ((rest // 3).astype(np.int32), (rest % 3).astype(np.int32), flat[rest].astype(np.int32))
+    return (entry // 3).astype(np.int32), (entry % 3).astype(np.int32), valid, overflow
 
 
 @partial(jax.jit, static_argnames=("kind",))
@@ -413,10 +399,6 @@ def _jaxopt_run(C0, w_l21, data, w, *, kind, maxiter, tol):
     return solver.run(C0, w_l21, data, w).params
 
 
-def _jaxopt_energy(C: Array, data: FmapData, w: dict[str, Array]) -> Array:
-    return _weighted_energy(C, data, w)
-
-
 def _prox_columns(C: Array, lam: Array, scaling: float = 1.0) -> Array:
     """Prox of ``lam * sum_j ||C[:, j]||``: shrink each column's norm by ``lam * scaling`` (group lasso)."""
     nrm = jnp.sqrt(jnp.sum(C**2, axis=0, keepdims=True))
@@ -432,8 +414,8 @@ def _jaxopt_solver(kind: str, maxiter: int, tol: float, size: int):
     # default CG tolerance, 1e-5, gives gradients good to only ~1e-4)
     lin = partial(jaxopt.linear_solve.solve_cg, tol=1e-12, maxiter=10 * size)
     if kind == "lbfgs":
-        return jaxopt.LBFGS(fun=_jaxopt_energy, maxiter=maxiter, tol=tol, implicit_diff=True, implicit_diff_solve=lin)
-    return jaxopt.ProximalGradient(fun=_jaxopt_energy, prox=_prox_columns, maxiter=maxiter, tol=tol,
+        return jaxopt.LBFGS(fun=_weighted_energy, maxiter=maxiter, tol=tol, implicit_diff=True, implicit_diff_solve=lin)
+    return jaxopt.ProximalGradient(fun=_weighted_energy, prox=_prox_columns, maxiter=maxiter, tol=tol,
                                    implicit_diff=True, implicit_diff_solve=lin)
 
 

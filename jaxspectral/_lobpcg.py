@@ -115,6 +115,21 @@ def guard_size(k: int) -> int:
     return max(10, k // 5)
 
 
+def block_size(k: int, n: int, guard: int | None = None) -> int:
+    """Block size ``b = k + guard`` (default :func:`guard_size`), reduced to ``n // 3`` where that still holds the
+    ``k`` wanted columns (:func:`lobpcg` needs ``3 b <= n``)."""
+    b = k + (guard_size(k) if guard is None else int(guard))
+    return max(k, min(b, n // 3))
+
+
+def as_pytree_callable(fn: Callable | None) -> Callable | None:
+    """Plain functions and ``functools.partial`` objects as static pytree nodes (``jax.tree_util.Partial``), so
+    they can be passed through ``jit`` next to pytree preconditioners (equinox modules)."""
+    if isinstance(fn, types.FunctionType | functools.partial):
+        return jax.tree_util.Partial(fn)
+    return fn
+
+
 def initial_block(n: int, b: int, key: Array, dtype=None) -> Float[Array, "n b"]:
     """A random starting block for :func:`lobpcg`.
 
@@ -145,11 +160,7 @@ def _sym_ell(pattern: SparsityPattern) -> tuple[np.ndarray, np.ndarray, np.ndarr
     rows = np.concatenate([pattern.rows, pattern.cols])
     cols = np.concatenate([pattern.cols, pattern.rows])
     entry = np.concatenate([np.arange(p), np.arange(p)])
-    # ELL width: mean degree + 2 (8 on a typical triangle mesh), the longer rows' extra entries in the COO
-    # remainder; padding to the largest degree (22 on the cat) made the product 2.7x slower (6.1 vs 2.3 ms, b = 120)
-    deg = np.bincount(rows, minlength=pattern.n)
-    cap = max(int(np.ceil(deg.mean())) + 2, 4) if deg.size else 4
-    nbr, slot_entry, rest = _ell_arrays(rows, cols, pattern.n, width_cap=cap)
+    nbr, slot_entry, rest = _ell_arrays(rows, cols, pattern.n)
     slot = np.where(slot_entry >= 0, entry[np.maximum(slot_entry, 0)], p).astype(np.int32)
     return nbr, slot, rows[rest].astype(np.int32), cols[rest].astype(np.int32), entry[rest].astype(np.int32)
 
@@ -449,8 +460,7 @@ def lobpcg(stiffness: SymmetricSparse, mass: SymmetricSparse, x0: Float[Array, "
     tol = default_tol(dtype) if tol is None else tol
     if preconditioner is None:
         preconditioner = JacobiPreconditioner.build(stiffness, mass)
-    elif isinstance(preconditioner, types.FunctionType | functools.partial):
-        preconditioner = jax.tree_util.Partial(preconditioner)  # plain functions become static pytree nodes
+    preconditioner = as_pytree_callable(preconditioner)
     res = _lobpcg_kernel(stiffness, mass, x0, preconditioner, shift, jnp.asarray(tol, dtype),
                          jnp.asarray(maxiter, jnp.int32), k=k)
     if getattr(preconditioner, "handle", None) is not None and not isinstance(res.iterations, jax.core.Tracer):

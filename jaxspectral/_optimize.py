@@ -58,6 +58,7 @@ from jaxtyping import Array, Float
 from ._descriptors import hks, wks
 from ._eigsh import eigsh
 from ._geometry import _face_cross, squared_edge_lengths
+from ._lobpcg import block_size
 from ._mesh import Mesh
 from ._operators import _dirichlet_index, laplacian, lift_interior
 from ._sparse import SymmetricSparse
@@ -518,7 +519,7 @@ def optimize_shape(
     x0_cold = None
     precond = None
     if use_lobpcg:
-        x0_cold = jax.random.normal(jax.random.key(0), (n_sol, min(n_eig + int(guard), n_sol)), dtype)
+        x0_cold = jax.random.normal(jax.random.key(0), (n_sol, block_size(n_eig, n_sol, guard)), dtype)
         x0 = x0_cold
     v = v0
     state = adam_init(v)

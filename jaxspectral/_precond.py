@@ -75,21 +75,23 @@ def _host_shift(mass: SymmetricSparse, sigma: float | None) -> float:
 # ~10x faster than ``segment_sum`` over COO for (n, b) blocks (measured on cat, n = 7207, b = 120: 2.3 ms vs 23 ms);
 # on GPU it is a plain coalesced gather. Rows longer than the ELL width spill into a COO remainder.
 # ---------------------------------------------------------------------------------------------------------------
-def _ell_arrays(rows: np.ndarray, cols: np.ndarray, n_rows: int, width_cap: int = 32):
+def _ell_arrays(rows: np.ndarray, cols: np.ndarray, n_rows: int, width_cap: int | None = None):
     """Host: ELL layout of the entries ``(rows[e], cols[e])``.
 
     Returns ``nbr (n_rows, D)``, ``slot_entry (n_rows, D)`` (entry index or ``-1`` for padding) and the entry indices
-    of the COO remainder (rows longer than ``D``).
+    of the COO remainder (rows longer than ``D``). ``D`` is the largest row length, capped at ``width_cap``
+    (default: the mean row length + 2, at least 4): padding every row to the longest one (22 on the cat's
+    Laplacian, mean 6) made the stiffness product 2.7x slower (b = 120: 6.1 against 2.3 ms with D = 8).
     """
     rows = np.asarray(rows, np.int64)
     cols = np.asarray(cols, np.int64)
     order = np.lexsort((cols, rows))
     r = rows[order]
     deg = np.bincount(r, minlength=n_rows)
+    if width_cap is None:
+        width_cap = max(int(np.ceil(deg.mean())) + 2, 4) if deg.size else 4
     width = int(deg.max()) if deg.size and deg.max() > 0 else 1
-    if width > width_cap:  # cap the padding; long rows go to the COO remainder
-        width = max(int(np.percentile(deg, 99.5)), 1)
-        width = min(width, width_cap)
+    width = min(width, width_cap)  # long rows' extra entries go to the COO remainder
     start = np.concatenate([[0], np.cumsum(deg)[:-1]])
     slot = np.arange(r.size) - start[r]
     in_ell = slot < width

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from ._conversions import nearest_neighbors
+from ._conversions import fmap_to_p2p, nearest_neighbors
 from ._sparse import SymmetricSparse
 
 __all__ = ["icp_refine", "zoomout", "zoomout_k2"]
@@ -58,9 +58,7 @@ def icp_refine(
     C0 = jnp.zeros((k2o, k1), fmap_12.dtype).at[:k2].set(fmap_12)
 
     def p2p(C):
-        if adjoint:
-            return nearest_neighbors(P1, P2 @ C, score_dtype=nn_dtype)
-        return nearest_neighbors(P1 @ C.T, P2, score_dtype=nn_dtype)
+        return fmap_to_p2p(C, P1, P2, adjoint=adjoint, score_dtype=nn_dtype)
 
     def body(_, C):
         return _orthogonalize(P2.T @ (mass2 @ P1[p2p(C)])).astype(C.dtype)

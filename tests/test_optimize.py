@@ -247,3 +247,11 @@ def test_reject_flips_safeguard(sphere):
     assert rejected.sum() > 0 and rejected[0] == 0
     # it still moved the vertex as far as it could: inward, towards the target
     assert float(safe.history.metrics["dist"][-1]) < float(safe.history.metrics["dist"][0])
+
+
+def test_lobpcg_on_a_small_mesh_uses_the_clamped_block(sphere):
+    """n = 42, k = 5: the default block (6 + 10 columns) needs 3 b > n; optimize_shape's cold start must use the
+    same reduced block as eigsh (it raised "block size b = 16 is too large")."""
+    target = js.spectrum(sphere.replace(vertices=sphere.vertices * 1.1), 6, method="dense")[0]
+    res = jo.isospectralize(sphere, target, 5, 3, method="lobpcg")
+    assert res.history.converged.all() and res.history.loss.shape == (3,)
