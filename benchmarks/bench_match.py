@@ -9,7 +9,9 @@ The setting of ``../shared/README.md``: WKS with 100 energies from 128 eigenpair
 every 5th descriptor column, a 35 x 35 map with weights (descr 1, lap 1e-2, dcomm 1e-1), then ICP, ZoomOut
 35 -> 50 and 35 -> 100 from the fitted map. pyFM runs with both meshes area-normalised (its better setting).
 Ours runs ``match`` with its defaults: the same plus the orientation term (weight 1e-1) and ZoomOut with
-mesh 2 oversampled 1.2x (ICP too); plain (square) ICP and ZoomOut from our fitted map are reported too.
+mesh 2 oversampled 1.2x (ICP too) and its coordinates above the fitted size low-passed (``lowpass=1``,
+:func:`jaxspectral.zoomout_lowpass_weights`); ZoomOut without the low-pass and plain (square) ICP and ZoomOut
+from our fitted map are reported too.
 
 Every map (ours and pyFM's) is scored with the same geodesic matrix: our heat method on the cat and (unless
 ``--no-pyfm``) pyFM's own (``TriMesh.geodesic_matrix``, the metric of the numbers in ``../shared/README.md``);
@@ -81,10 +83,13 @@ def _ours(cat: js.Mesh, lion: js.Mesh, lm: np.ndarray) -> tuple[dict, dict]:
     M2 = js.laplacian(lion.replace(vertices=lion.vertices / np.sqrt(float(lion.total_area))))[1]
     b = (res.fmap_fit, res.evecs1, res.evecs2, M2)
     nn = {"nn_dtype": jnp.float32}  # match's default precision of the nearest-neighbour scores
+    lowpass = js.zoomout_lowpass_weights(res.evals2, 35, 100, 1.2)  # match's default (lowpass=1) at k_final=100
     for name, fn in (
         ("icp", lambda: js.icp_refine(*b, oversample=1.2, **nn)),
         ("icp_plain", lambda: js.icp_refine(*b, **nn)),
-        ("zoomout100", lambda: js.zoomout(*b, k_end=100, oversample=1.2, **nn)),
+        ("zoomout100", lambda: js.zoomout(*b, k_end=100, oversample=1.2, column_weights=lowpass, **nn)),
+        ("zoomout50_unweighted", lambda: js.zoomout(*b, k_end=50, oversample=1.2, **nn)),
+        ("zoomout100_unweighted", lambda: js.zoomout(*b, k_end=100, oversample=1.2, **nn)),
         ("zoomout50_plain", lambda: js.zoomout(*b, k_end=50, **nn)),
         ("zoomout100_plain", lambda: js.zoomout(*b, k_end=100, **nn)),
     ):
@@ -139,8 +144,10 @@ def main(argv: list[str] | None = None) -> dict:
         ratios["pipeline_first_call_over_pyfm"] = first["total"] / t_pyfm["pipeline"]
         ratios["pipeline_second_call_over_pyfm"] = t_ours["second_call"]["total"] / t_pyfm["pipeline"]
 
-    cols = ("fit", "icp", "zoomout50", "zoomout100", "icp_plain", "zoomout50_plain", "zoomout100_plain")
-    print("error x1000 (same geodesic matrix)      fit     icp  zoom50 zoom100 (plain: icp zoom50 zoom100)")
+    cols = ("fit", "icp", "zoomout50", "zoomout100", "zoomout50_unweighted", "zoomout100_unweighted", "icp_plain",
+            "zoomout50_plain", "zoomout100_plain")
+    print("error x1000 (same geodesic matrix)      fit     icp  zoom50 zoom100 (no lowpass: zoom50 zoom100) "
+          "(plain: icp zoom50 zoom100)")
     for who, e in errors.items():
         if e:
             print(f"  {who:37s} " + " ".join(f"{e[k]:7.1f}" if k in e else "      -" for k in cols))

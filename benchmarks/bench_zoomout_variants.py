@@ -22,7 +22,12 @@ k = 50 and k = 100. Variants (``--variants``, any of):
   C_ij^2``, with ``d_ij = ((lambda2_i - lambda1_j) / (lambda2_i + lambda1_j))^2`` (``lapreg``, relative) or
   ``(lambda2_i - lambda1_j)^2 / lambda1_k^2`` (``lapreg_abs``, k the current size);
 * ``ortho``: every projected map replaced by its closest semi-orthogonal matrix (``U V^T`` of its SVD: ICP's
-  Procrustes step inside ZoomOut).
+  Procrustes step inside ZoomOut);
+* ``tail:P`` / ``tail35:P``: spectral coordinates above mesh 2's index ``k2(50)`` / ``k2(35)`` low-passed by
+  ``(lambda2_r / lambda2_j)^P`` (``tail35:1`` is ``match``'s default, :func:`jaxspectral.zoomout_lowpass_weights`);
+  ``tail50_descr:P``: ``tail:P`` plus ``descr:0.3``.
+
+``--k-end K`` runs ZoomOut to K (default 100); ``--trajectory`` reports the error every 10 sizes.
 
 Command: ``python benchmarks/bench_zoomout_variants.py`` (results in ``benchmarks/results/zoomout_variants.json``).
 """
@@ -59,6 +64,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--variants", nargs="+", default=DEFAULT)
     ap.add_argument("--oversample", type=float, default=1.2)
     ap.add_argument("--results-dir", default=None)
+    ap.add_argument("--k-end", type=int, default=100)
+    ap.add_argument("--trajectory", action="store_true", help="report the error every 10 sizes")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     _, lm, gt, cat, lion = load_cat_lion("bench_zoomout_variants")
@@ -70,8 +77,10 @@ def main(argv: list[str] | None = None) -> dict:
         return float(np.mean(D[inv, np.asarray(p)]) * scale)
 
     o = args.oversample
-    k_end = 100
-    r = js.match(cat, lion, landmarks=lm, refine=None, k_final=k_end, oversample=o)
+    k_end = args.k_end
+    # (ZoomOut's refinement is only run for the spectrum it needs beyond k_descr = 128 eigenpairs)
+    r = js.match(cat, lion, landmarks=lm, refine="zoomout" if js.zoomout_k2(k_end, o) > 128 else None,
+                 k_final=k_end, oversample=o)
     C0, U1, U2 = np.asarray(r.fmap_fit), np.asarray(r.evecs1), np.asarray(r.evecs2)
     ev2 = np.asarray(r.evals2)
     ev1 = np.asarray(r.evals1)
@@ -112,13 +121,15 @@ def main(argv: list[str] | None = None) -> dict:
         return idx[np.arange(len(idx)), np.argmax(plan, 1)], idx, plan
 
     def zoomout(descr=0.0, descr_scaled=False, power=0.0, adjoint=0.0, pin=False, sink=0.0, sink_soft=True, lapreg=0.0,
-                lap_abs=False, ortho=False):
+                lap_abs=False, ortho=False, tail=0.0, tail_k=50):
         C, out = C0.copy(), {}
         for k in range(C0.shape[1], k_end + 1):
             kk2 = k2of(k)
             Ck = np.zeros((kk2, k))
             Ck[: min(kk2, C.shape[0]), : min(k, C.shape[1])] = C[:kk2, :k]
             wt = (ev2[:kk2] + ev2[1]) ** (-power)
+            if tail:  # low-pass beyond mesh 2's eigenvalue of index k2(tail_k)
+                wt = wt * np.minimum(1.0, ev2[k2of(tail_k)] / np.maximum(ev2[:kk2], 1e-300)) ** tail
             P, Q = [U1[:, :k] @ Ck.T * wt], [U2[:, :kk2] * wt]
             if adjoint:
                 P.append(adjoint * U1[:, :k])
@@ -133,7 +144,7 @@ def main(argv: list[str] | None = None) -> dict:
                 p = _host_nearest_neighbors(np.hstack(P).astype(np.float32), np.hstack(Q).astype(np.float32), 512)
             if pin:
                 p[lm[:, 1]] = lm[:, 0]
-            if k in (50, 100):
+            if k in (50, k_end) or (args.trajectory and k % 10 == 0):
                 out[str(k)] = err(p)
             if k < k_end and sink and sink_soft:
                 pulled = np.einsum("ij,ijk->ik", plan, U1[nidx, : k + 1])
@@ -157,13 +168,14 @@ def main(argv: list[str] | None = None) -> dict:
               "spectral_weight": {"power": x}, "adjoint": {"adjoint": x}, "pin": {"pin": True},
               "sinkhorn": {"sink": x}, "sinkhorn_hard": {"sink": x, "sink_soft": False},
               "lapreg": {"lapreg": x}, "lapreg_abs": {"lapreg": x, "lap_abs": True},
-              "ortho": {"ortho": True}}.get(name)
+              "ortho": {"ortho": True}, "tail": {"tail": x},
+              "tail35": {"tail": x, "tail_k": 35}, "tail50_descr": {"tail": x, "descr": 0.3}}.get(name)
         if kw is None:
             sys.exit(f"unknown variant {v!r}")
         t0 = time.perf_counter()
         rows[v] = zoomout(**kw)
-        print(f"{v:24s} k = 50: {rows[v]['50']:6.2f}   k = 100: {rows[v]['100']:6.2f}   "
-              f"({time.perf_counter() - t0:.1f} s)", flush=True)
+        print(f"{v:24s} " + "  ".join(f"k = {key}: {val:6.2f}" for key, val in rows[v].items())
+              + f"   ({time.perf_counter() - t0:.1f} s)", flush=True)
     payload = {"benchmark": "zoomout_variants", "command": " ".join(sys.argv), "oversample": o,
                "errors_x1000": rows, "total_wall_s": time.perf_counter() - t_start}
     path = write_results("zoomout_variants", payload, args.results_dir)

@@ -118,6 +118,7 @@ from ._precond import JacobiPreconditioner as JacobiPreconditioner
 from ._refine import icp_refine as icp_refine
 from ._refine import zoomout as zoomout
 from ._refine import zoomout_k2 as zoomout_k2
+from ._refine import zoomout_lowpass_weights as zoomout_lowpass_weights
 from ._sparse import SparsityPattern as SparsityPattern
 from ._sparse import SymmetricSparse as SymmetricSparse
 from ._topology import Topology as Topology

@@ -428,32 +428,48 @@ def effective_weights(
     ``(m / (k1 k2)) sum(mask)``; commutativity ``(m / (k1 k2)) sum_q (k2 ||X_q||^2 + k1 ||Y_q||^2 - 2 tr X_q tr Y_q)
     / p_eff``, with ``m = min(k1, k2)`` and ``p_eff = (tr G)^2 / ||G||^2`` (``G = A[1:]^T A[1:]``) the effective
     number of independent descriptors; the orientation term (``data.orient1/2``) is normalised like the
-    commutativity term, with its own operators.
+    commutativity term, with its own operators. Terms with weight 0 are left out of the result.
     """
-    A, B = np.asarray(data.A), np.asarray(data.B)
+    weights = tuple(float(w) for w in (w_descr, w_lap, w_comm, w_orient))
+    if weights[3] and (data.orient1 is None or data.orient2 is None):
+        raise ValueError("w_orient > 0 needs data.orient1 and data.orient2 (jaxspectral.orientation_operators)")
+    present = tuple(bool(w) for w in weights)
+    out = _effective_weights_jit(data, jnp.asarray(weights, data.A.dtype), present=present)
+    return {key: float(val) for key, val in out.items()}
+
+
+_WEIGHT_NAMES = ("w_descr", "w_lap", "w_comm", "w_orient")
+
+
+def _scaled_weights(data: FmapData, weights: Array, present: tuple[bool, bool, bool, bool]) -> dict[str, Array]:
+    """Traceable core of :func:`effective_weights`: ``weights`` (4,) array (descr, lap, comm, orient), ``present``
+    (static) which of them are non-zero; returns scalar arrays for the present terms (descr always)."""
+    A, B = data.A, data.B
     k1, k2 = A.shape[0], B.shape[0]
     m = min(k1, k2)
+    tiny = jnp.finfo(A.dtype).tiny
 
     def peff(F):
         g = F[1:].T @ F[1:]
-        d = np.sum(g**2)
-        return np.trace(g) ** 2 / d if d > 0 else 1.0
+        d = jnp.sum(g**2)
+        return jnp.where(d > 0, jnp.trace(g) ** 2 / jnp.where(d > 0, d, 1.0), 1.0)
+
+    p_eff = jnp.maximum(0.5 * (peff(A) + peff(B)), 1e-12)
 
     def op_size(o1, o2):
-        o1, o2 = np.asarray(o1), np.asarray(o2)
-        tr = (k2 * np.sum(o1**2) + k1 * np.sum(o2**2)
-              - 2 * np.sum(np.trace(o1, axis1=1, axis2=2) * np.trace(o2, axis1=1, axis2=2)))
-        return max(max(tr, 0.0) * m / (k1 * k2) / p_eff, 1e-300)
+        tr = (k2 * jnp.sum(o1**2) + k1 * jnp.sum(o2**2)
+              - 2 * jnp.sum(jnp.trace(o1, axis1=1, axis2=2) * jnp.trace(o2, axis1=1, axis2=2)))
+        return jnp.maximum(jnp.maximum(tr, 0.0) * m / (k1 * k2) / p_eff, tiny)
 
-    p_eff = max(0.5 * (peff(A) + peff(B)), 1e-12)
-    total = w_descr + w_lap + w_comm + w_orient
-    out = {"w_descr": w_descr / total / max(m * np.sum(A[1:] ** 2) / k1 / p_eff, 1e-300)}
-    if w_lap:
-        out["w_lap"] = w_lap / total / max(m * float(np.sum(np.asarray(data.lap_mask))) / (k1 * k2), 1e-300)
-    if w_comm:
-        out["w_comm"] = w_comm / total / op_size(data.ops1, data.ops2)
-    if w_orient:
-        if data.orient1 is None or data.orient2 is None:
-            raise ValueError("w_orient > 0 needs data.orient1 and data.orient2 (jaxspectral.orientation_operators)")
-        out["w_orient"] = w_orient / total / op_size(data.orient1, data.orient2)
-    return out
+    total = jnp.sum(weights)
+    sizes = {
+        "w_descr": lambda: jnp.maximum(m * jnp.sum(A[1:] ** 2) / k1 / p_eff, tiny),
+        "w_lap": lambda: jnp.maximum(m * jnp.sum(data.lap_mask) / (k1 * k2), tiny),
+        "w_comm": lambda: op_size(data.ops1, data.ops2),
+        "w_orient": lambda: op_size(data.orient1, data.orient2),
+    }
+    return {name: weights[i] / total / sizes[name]() for i, name in enumerate(_WEIGHT_NAMES)
+            if present[i] or i == 0}
+
+
+_effective_weights_jit = jax.jit(_scaled_weights, static_argnames=("present",))

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from functools import partial
+from functools import lru_cache, partial
 from typing import Any, Literal, NamedTuple
 
 import jax
@@ -16,16 +16,17 @@ from ._descriptors import hks, hks_landmarks, hks_times, normalize_descriptors, 
 from ._eigsh import eigsh
 from ._fmaps import (
     FmapData,
+    _closed_form,
+    _scaled_weights,
     descriptor_operators,
     effective_weights,
     fit_fmap,
-    fit_fmap_closed_form,
     laplacian_mask,
     orientation_operators,
 )
 from ._mesh import Mesh
 from ._operators import laplacian
-from ._refine import icp_refine, zoomout, zoomout_k2
+from ._refine import icp_refine, zoomout, zoomout_k2, zoomout_lowpass_weights
 
 __all__ = ["MatchResult", "match"]
 
@@ -88,7 +89,6 @@ def _descriptors(kind, evals, evecs, mass, lm, n_descr, step):
     return normalize_descriptors(jnp.concatenate(d, axis=1)[:, ::step], mass)
 
 
-@partial(jax.jit, static_argnames=("k_spec", "k", "k_descr", "kind", "n_descr", "step", "orient", "normalize"))
 def _prepare(mesh, lm, *, k_spec, k, k_descr, kind, n_descr, step, orient, normalize):
     """One mesh's side of :func:`match`, one compiled program: (unit-area) mesh, mass, eigenpairs, descriptors,
     projected descriptors (k, p), descriptor operators and (if ``orient``) orientation operators."""
@@ -100,6 +100,42 @@ def _prepare(mesh, lm, *, k_spec, k, k_descr, kind, n_descr, step, orient, norma
     Uk = U[:, :k]
     G = orientation_operators(mesh, d, Uk, M) if orient else None
     return mesh, M, ev, U, d, Uk.T @ (M @ d), descriptor_operators(d, Uk, M), G
+
+
+def _fit_stage(prep1, prep2, weights, *, k, present, nn_dtype):
+    """The closed-form fit and its p2p map, one program: FmapData, scale-free weights, solve, conversion."""
+    (_, _, ev1, U1, _, A, X1, G1), (_, _, ev2, U2, _, B, X2, G2) = prep1, prep2
+    data = FmapData(A, B, laplacian_mask(ev1[:k], ev2[:k], "resolvent"), X1, X2, G1, G2)
+    w = _scaled_weights(data, weights, present)
+    C = _closed_form(data.A, data.B, data.lap_mask, w["w_descr"], w.get("w_lap", 0.0),
+                     tuple((w[name], X, Y) for name, X, Y in (("w_comm", X1, X2), ("w_orient", G1, G2)) if name in w))
+    return C, fmap_to_p2p(C, U1, U2, score_dtype=nn_dtype), w
+
+
+def _refine_stage(C, U1, U2, M2, ev2, *, refine, k_final, oversample, nn_dtype, lowpass):
+    if refine == "zoomout":
+        wts = None if lowpass == 0 else zoomout_lowpass_weights(ev2, C.shape[1], k_final, oversample, lowpass)
+        return zoomout(C, U1, U2, M2, k_end=k_final, oversample=oversample, column_weights=wts, nn_dtype=nn_dtype)
+    return icp_refine(C, U1, U2, M2, oversample=oversample, nn_dtype=nn_dtype)
+
+
+#: XLA options of ``match``'s one-shot programs on the CPU: the legacy (non-MLIR) fusion emitters compile the
+#: preprocessing ~30% faster (cat: 2.9 against 4.0 CPU-seconds for Laplacian, descriptors, operators, fit and
+#: ZoomOut) at equal run time (``benchmarks/RESULTS.md``).
+CPU_COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+@lru_cache(maxsize=4)
+def _programs(backend: str):
+    """``match``'s compiled stages for a backend (options differ on the CPU)."""
+    opts = CPU_COMPILER_OPTIONS if backend == "cpu" else None
+    return (
+        jax.jit(_prepare, static_argnames=("k_spec", "k", "k_descr", "kind", "n_descr", "step", "orient", "normalize"),
+                compiler_options=opts),
+        jax.jit(_fit_stage, static_argnames=("k", "present", "nn_dtype"), compiler_options=opts),
+        jax.jit(_refine_stage, static_argnames=("refine", "k_final", "oversample", "nn_dtype", "lowpass"),
+                compiler_options=opts),
+    )
 
 
 def match(
@@ -117,6 +153,7 @@ def match(
     area_normalize: bool = True,
     solver: Literal["closed_form", "lbfgs"] = "closed_form",
     oversample: float = 1.2,
+    lowpass: float = 1.0,
     nn_dtype: Any = jnp.float32,
     verbose: bool = False,
 ) -> MatchResult:
@@ -147,6 +184,12 @@ def match(
         Exact Cholesky solve of the quadratic energy (default) or optimistix L-BFGS on it.
     oversample : float
         ZoomOut's and ICP's mesh-2 basis size relative to mesh 1's (1.0: plain, square refinement).
+    lowpass : float
+        ZoomOut's nearest-neighbour coordinates above the fitted map's size are weighted by ``(lambda2_k2 /
+        lambda2_j) ** lowpass`` (:func:`jaxspectral.zoomout_lowpass_weights`; 0: plain ZoomOut). The frequencies
+        the fit did not constrain count less, so the error stops growing with ``k_final``: cat -> lion error x1000
+        at k_final = 50 / 100 / 200 is 19.9 / 19.8 / 28.0 with 1 (the default), 19.8 / 21.1 / 33.3 with 0
+        (``benchmarks/RESULTS.md``).
     nn_dtype : dtype or None
         Precision of the nearest-neighbour scores of the p2p conversions (:func:`jaxspectral.nearest_neighbors`):
         float32 by default (half the time; cat -> lion errors unchanged to 0.01), ``None`` for the working dtype.
@@ -165,6 +208,9 @@ def match(
                       ("subsample_step", subsample_step)):
         if not isinstance(val, int | np.integer) or val < 1:
             raise ValueError(f"{name} must be a positive int; got {val!r}")
+    if not (isinstance(lowpass, int | float) and lowpass >= 0):
+        raise ValueError(f"lowpass must be a non-negative number (0: plain ZoomOut); got {lowpass!r}")
+    lowpass = float(lowpass)
     if not oversample >= 1.0:
         raise ValueError(f"oversample must be >= 1 (mesh 2's basis size relative to mesh 1's); got {oversample}")
     lm = _check_landmarks(landmarks, mesh1.n_vertices, mesh2.n_vertices)
@@ -182,29 +228,32 @@ def match(
         raise ValueError(f"unknown descriptor {descriptor!r}; expected 'wks' or 'hks'")
     static = {"k_spec": k_spec, "k": k, "k_descr": k_descr, "kind": descriptor, "n_descr": n_descr,
               "step": subsample_step, "orient": bool(weights[3]), "normalize": area_normalize}
-    # one compiled program per mesh (running the two in threads was measured not to overlap their compilation)
-    (mesh1, M1, ev1, U1, d1, A, X1, G1), (mesh2, M2, ev2, U2, d2, B, X2, G2) = (
-        jax.block_until_ready(_prepare(m, None if lm is None else jnp.asarray(lm[:, i]), **static))
-        for i, m in enumerate((mesh1, mesh2)))
-    data = FmapData(A, B, laplacian_mask(ev1[:k], ev2[:k], "resolvent"), X1, X2, G1, G2)
-    w = effective_weights(data, *weights)
+    prepare, fit_stage, refine_stage = _programs(jax.default_backend())
+    lms = [None if lm is None else jnp.asarray(lm[:, i]) for i in range(2)]
+    present = tuple(w > 0 for w in weights)
+    fit_static = {"k": k, "present": present, "nn_dtype": nn_dtype}
+    ref_static = {"refine": refine, "k_final": k_final if refine == "zoomout" else k, "oversample": oversample,
+                  "nn_dtype": nn_dtype, "lowpass": lowpass}
+    prep1 = jax.block_until_ready(prepare(mesh1, lms[0], **static))
+    prep2 = jax.block_until_ready(prepare(mesh2, lms[1], **static))
+    (mesh1, M1, ev1, U1, d1, A, X1, G1), (mesh2, M2, ev2, U2, d2, B, X2, G2) = prep1, prep2
     timings["preprocess"] = time.perf_counter() - t0
     if solver == "closed_form":
-        C = fit_fmap_closed_form(data, w["w_descr"], w.get("w_lap", 0.0), w.get("w_comm", 0.0), w.get("w_orient", 0.0))
+        C, p2p_fit, w = jax.block_until_ready(
+            fit_stage(prep1, prep2, jnp.asarray(weights, ev1.dtype), **fit_static))
     else:  # L-BFGS from the map of the constant functions (sign of the bases' first columns, sqrt of the areas)
+        data = FmapData(A, B, laplacian_mask(ev1[:k], ev2[:k], "resolvent"), X1, X2, G1, G2)
+        w = effective_weights(data, *weights)
         sign = jnp.sign(U1[0, 0] * U2[0, 0])
         C0 = jnp.zeros((k, k), A.dtype).at[0, 0].set(sign * jnp.sqrt(jnp.sum(M2.diag) / jnp.sum(M1.diag)))
         C = fit_fmap(data, w, C0=C0)
-    p2p_fit = jax.block_until_ready(fmap_to_p2p(C, U1, U2, score_dtype=nn_dtype))
+        p2p_fit = jax.block_until_ready(fmap_to_p2p(C, U1, U2, score_dtype=nn_dtype))
+    w = {key: float(val) for key, val in w.items()}
     timings["fit"] = time.perf_counter() - t0 - timings["preprocess"]
-    if refine == "zoomout":
-        Cr, p2p = zoomout(C, U1, U2, M2, k_end=k_final, oversample=oversample, nn_dtype=nn_dtype)
-    elif refine == "icp":
-        Cr, p2p = icp_refine(C, U1, U2, M2, oversample=oversample, nn_dtype=nn_dtype)
-    elif refine is None:
+    if refine is None:
         Cr, p2p = C, p2p_fit
-    else:  # validated on entry
-        raise AssertionError(refine)
+    else:
+        Cr, p2p = refine_stage(C, U1, U2, M2, ev2, **ref_static)
     p2p.block_until_ready()
     timings["refine"] = time.perf_counter() - t0 - sum(timings.values())
     timings["total"] = time.perf_counter() - t0

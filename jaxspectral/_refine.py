@@ -17,7 +17,7 @@ from jaxtyping import Array, Float, Int
 from ._conversions import fmap_to_p2p, nearest_neighbors
 from ._sparse import SymmetricSparse
 
-__all__ = ["icp_refine", "zoomout", "zoomout_k2"]
+__all__ = ["icp_refine", "zoomout", "zoomout_k2", "zoomout_lowpass_weights"]
 
 
 def _orthogonalize(C: Array) -> Array:
@@ -70,6 +70,28 @@ def icp_refine(
 def zoomout_k2(k1: int, oversample: float) -> int:
     """Mesh-2 basis size used by :func:`zoomout` for ``k1`` mesh-1 functions: ``round(oversample * k1)``."""
     return max(k1, int(round(oversample * k1)))
+
+
+def zoomout_lowpass_weights(
+    evals2: Float[Array, " K2"], k: int, k_end: int, oversample: float = 1.0, lowpass: float = 1.0
+) -> Float[Array, " k2_end"]:
+    """ZoomOut coordinate weights (``column_weights`` of :func:`zoomout`) that damp the frequencies above a
+    starting map's size: ``(lambda2_r / max(lambda2_j, lambda2_r)) ** lowpass`` for ``j < k2_end =
+    zoomout_k2(k_end, oversample)``, with ``r = zoomout_k2(k, oversample)`` and ``k`` the starting map's size.
+
+    Weights are 1 on the first ``r`` mesh-2 frequencies (those a descriptor fit constrained) and decay as
+    ``lambda^-lowpass`` above, so the nearest-neighbour search trusts the frequencies only ZoomOut matched less.
+    On a non-isometric pair this stops the error from growing with ``k_end`` (cat -> lion, ``lowpass = 1``:
+    19.9 at k = 50, 19.8 at 100; unweighted 19.8 and 21.1; ``benchmarks/RESULTS.md``). ``evals2`` (ascending,
+    at least ``k2_end`` of them) are mesh 2's eigenvalues.
+    """
+    k2, k2_end = zoomout_k2(k, oversample), zoomout_k2(k_end, oversample)
+    if k > k_end:
+        raise ValueError(f"the starting map's size k = {k} exceeds k_end = {k_end}")
+    if evals2.shape[0] < k2_end:
+        raise ValueError(f"zoomout_lowpass_weights needs {k2_end} eigenvalues of mesh 2; got {evals2.shape[0]}")
+    ref = evals2[min(k2, k2_end - 1)]  # k == k_end: all weights 1
+    return (ref / jnp.maximum(evals2[:k2_end], ref)) ** lowpass
 
 
 @partial(jax.jit, static_argnames=("k_end", "step", "adjoint", "oversample", "nn_dtype"))

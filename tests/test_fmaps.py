@@ -287,6 +287,71 @@ def test_zoomout_adjoint_padded_search_equals_unpadded():
         np.testing.assert_allclose(C, U2[:, :20].T @ (M2 @ U1[p, :20]), atol=1e-12)
 
 
+def test_zoomout_lowpass_weights():
+    ev = jnp.asarray(np.r_[-1e-14, np.arange(1.0, 80.0)])  # a round-off negative zero eigenvalue
+    w = js.zoomout_lowpass_weights(ev, 10, 50, oversample=1.2, lowpass=1.0)
+    r = js.zoomout_k2(10, 1.2)
+    assert w.shape == (js.zoomout_k2(50, 1.2),)
+    np.testing.assert_array_equal(w[: r + 1], 1.0)  # the fitted frequencies (and the zero one) keep weight 1
+    np.testing.assert_allclose(w[r + 1:], ev[r] / ev[r + 1: w.shape[0]], rtol=1e-15)
+    np.testing.assert_allclose(js.zoomout_lowpass_weights(ev, 10, 50, 1.2, lowpass=2.0), w**2, rtol=1e-14)
+    np.testing.assert_array_equal(js.zoomout_lowpass_weights(ev, 50, 50, 1.2), 1.0)  # nothing above the start
+    with pytest.raises(ValueError, match="needs 60 eigenvalues"):
+        js.zoomout_lowpass_weights(ev[:40], 10, 50, 1.2)
+    with pytest.raises(ValueError, match="exceeds k_end"):
+        js.zoomout_lowpass_weights(ev, 60, 50)
+
+
+def test_match_refinement_is_zoomout_with_lowpass_weights():
+    """match's refined map is js.zoomout from its fitted map with zoomout_lowpass_weights (plain with lowpass=0)."""
+    m1, m2, _ = _pair()
+    kw = dict(k=12, k_final=24, k_descr=40, n_descr=30)
+    M2 = js.laplacian(m2.replace(vertices=m2.vertices / jnp.sqrt(m2.total_area)))[1]
+    for lowpass in (1.0, 0.0):
+        res = js.match(m1, m2, lowpass=lowpass, **kw)
+        wts = js.zoomout_lowpass_weights(res.evals2, 12, 24, 1.2, lowpass) if lowpass else None
+        C, p = js.zoomout(res.fmap_fit, res.evecs1, res.evecs2, M2, k_end=24, oversample=1.2, column_weights=wts,
+                          nn_dtype=jnp.float32)
+        np.testing.assert_allclose(res.fmap_12, C, atol=1e-10)
+        np.testing.assert_array_equal(res.p2p_21, p)
+    with pytest.raises(ValueError, match="lowpass must be a non-negative number"):
+        js.match(m1, m2, lowpass=-1.0, **kw)
+
+
+def test_effective_weights_formula():
+    """The scale-free weights against the formula written out in NumPy (pyFM's canonical_taus with p_eff)."""
+    rng = np.random.default_rng(0)
+    k1, k2, p, q = 6, 5, 9, 3
+    A, B = rng.standard_normal((k1, p)), rng.standard_normal((k2, p))
+    X, Y = rng.standard_normal((q, k1, k1)), rng.standard_normal((q, k2, k2))
+    G, H = rng.standard_normal((2, k1, k1)), rng.standard_normal((2, k2, k2))
+    mask = rng.random((k2, k1))
+    data = js.FmapData(jnp.asarray(A), jnp.asarray(B), jnp.asarray(mask), jnp.asarray(X), jnp.asarray(Y),
+                       jnp.asarray(G), jnp.asarray(H))
+    w = js.effective_weights(data, 1.0, 1e-2, 1e-1, 1e-1)
+
+    def peff(F):
+        g = F[1:].T @ F[1:]
+        return np.trace(g) ** 2 / np.sum(g**2)
+
+    pe, m, total = 0.5 * (peff(A) + peff(B)), min(k1, k2), 1.21
+
+    def op(o1, o2):
+        tr = k2 * np.sum(o1**2) + k1 * np.sum(o2**2) - 2 * np.sum(np.trace(o1, axis1=1, axis2=2)
+                                                                  * np.trace(o2, axis1=1, axis2=2))
+        return max(tr, 0.0) * m / (k1 * k2) / pe
+
+    expect = {"w_descr": 1.0 / total / (m * np.sum(A[1:] ** 2) / k1 / pe),
+              "w_lap": 1e-2 / total / (m * np.sum(mask) / (k1 * k2)),
+              "w_comm": 1e-1 / total / op(X, Y), "w_orient": 1e-1 / total / op(G, H)}
+    assert set(w) == set(expect)
+    for key, val in expect.items():
+        assert w[key] == pytest.approx(val, rel=1e-12), key
+    assert set(js.effective_weights(data, 1.0, 0.0, 1e-1)) == {"w_descr", "w_comm"}  # zero weights are left out
+    with pytest.raises(ValueError, match="w_orient > 0 needs"):
+        js.effective_weights(data._replace(orient1=None), 1.0, 0.0, 0.0, 1.0)
+
+
 def test_gradients_through_refinement_on_every_backend():
     """Nearest-neighbour indices carry no derivative: the host search must not break gradients (CPU)."""
     m1, m2, _ = _pair()
@@ -435,11 +500,13 @@ def test_cat_lion_reference_setting(cat, lion, shared_data):
     err = lambda p: 1000 * float(np.mean(D[inv, np.asarray(p)]) / np.sqrt(float(cat.total_area)))  # noqa: E731
     M2 = js.laplacian(lion.replace(vertices=lion.vertices / jnp.sqrt(lion.total_area)))[1]
     _, p_icp = js.icp_refine(res.fmap_fit, res.evecs1, res.evecs2, M2, oversample=1.2)
-    _, p_zo100 = js.zoomout(res.fmap_fit, res.evecs1, res.evecs2, M2, k_end=100, oversample=1.2)
-    # measured (ours / pyFM in the same run and metric): fitted 36.0 / 49.1, ICP 19.7 / 24.4, ZoomOut to 50
-    # 19.8 / 21.2, to 100 21.1 / 25.0; the issue's thresholds are pyFM's best: 49.0 / 24.3 / 21.8
+    lowpass = js.zoomout_lowpass_weights(res.evals2, 35, 100, 1.2)  # match's default refinement, on to 100
+    _, p_zo100 = js.zoomout(res.fmap_fit, res.evecs1, res.evecs2, M2, k_end=100, oversample=1.2,
+                            column_weights=lowpass, nn_dtype=jnp.float32)
+    # measured (ours / pyFM in the same run and metric, benchmarks/RESULTS.md): fitted 36.0 / 49.1, ICP 19.7 / 24.4,
+    # ZoomOut to 50 19.9 / 21.2, to 100 19.8 / 25.0; the issue's thresholds are pyFM's best: 49.0 / 24.3 / 21.8
     assert err(res.p2p_fit) <= 49.0
     assert err(p_icp) <= 24.3
     assert err(res.p2p_21) <= 21.8
-    # ZoomOut on to 100 stays below pyFM's best at 50 (plain square ZoomOut: 25.0 here)
-    assert err(p_zo100) <= 21.8
+    # and ZoomOut on to 100 is no worse than to 50 (without the low-pass: 19.8 -> 21.1; plain square ZoomOut 25.0)
+    assert err(p_zo100) <= err(res.p2p_21)
