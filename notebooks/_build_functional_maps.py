@@ -134,13 +134,17 @@ fig.colorbar(im, ax=axes, shrink=0.8);'''),
 Both start from the fitted map and use the eigenvectors `js.match` returns (of the unit-area meshes, so the
 mass matrix is that of `mesh2` as scaled above). `js.icp_refine` keeps k mesh-1 functions and alternates
 nearest neighbours with the closest orthonormal map; `js.zoomout` grows the map one frequency at a time.
-`js.match` already returned ZoomOut to `k_final`; here also a longer ZoomOut, with the same oversampling."""),
+`js.match` already returned ZoomOut to `k_final`; here also a longer ZoomOut, with the same oversampling and the
+same low-pass of the coordinates above the fitted size (`js.zoomout_lowpass_weights`, `match(lowpass=1)`), which
+keeps the error from growing with the size on this non-isometric pair."""),
     new_code_cell('''M2 = js.laplacian(mesh2)[1]  # lumped mass, as in js.match
 t0 = time.perf_counter()
 C_icp, p2p_icp = js.icp_refine(res.fmap_fit, res.evecs1, res.evecs2, M2, oversample=OVERSAMPLE)
 p2p_icp.block_until_ready()
 t1 = time.perf_counter()
-C_zoom, p2p_zoom = js.zoomout(res.fmap_fit, res.evecs1, res.evecs2, M2, k_end=K_ZOOM, oversample=OVERSAMPLE)
+lowpass = js.zoomout_lowpass_weights(res.evals2, K, K_ZOOM, OVERSAMPLE)  # js.match's default (lowpass=1)
+C_zoom, p2p_zoom = js.zoomout(res.fmap_fit, res.evecs1, res.evecs2, M2, k_end=K_ZOOM, oversample=OVERSAMPLE,
+                              column_weights=lowpass)
 p2p_zoom.block_until_ready()
 print(f"ICP {t1 - t0:.2f} s, ZoomOut {K} -> {K_ZOOM} {time.perf_counter() - t1:.2f} s (including compilation)")
 maps = {"fitted": res.p2p_fit, "ICP": p2p_icp, f"ZoomOut {K}→{K_FINAL}": res.p2p_21,
