@@ -292,15 +292,15 @@ def fit_fmap(
     ----------
     data : FmapData
     weights : dict, optional
-        Keyword weights of :func:`fmap_energy` (``w_descr``, ``w_lap``, ``w_comm``, ``w_orth``); default
-        ``{"w_descr": 1}``.
+        Keyword weights of :func:`fmap_energy` (``w_descr``, ``w_lap``, ``w_comm``, ``w_orient``, ``w_orth``) with its
+        defaults: a missing ``w_descr`` is 1, the others 0 (as :func:`fit_fmap_jaxopt`).
     C0 : (k2, k1), optional
         Initial map (default zeros).
     solver : {"lbfgs", "bfgs", "gauss_newton", "levenberg_marquardt"}
         Quasi-Newton minimisers on the energy, or least-squares solvers on its residual form
         (all terms are sums of squares).
     """
-    weights = {"w_descr": 1.0} if weights is None else dict(weights)
+    weights = {"w_descr": 1.0, **({} if weights is None else dict(weights))}  # fmap_energy's defaults
     if not _is_zero(weights.get("w_l21", 0.0)):
         raise ValueError("the 2,1-norm term is not smooth: use fit_fmap_jaxopt(..., w_l21=...) (proximal gradient)")
     unknown = set(weights) - {"w_descr", "w_lap", "w_comm", "w_orient", "w_orth", "w_l21"}

@@ -51,6 +51,14 @@ def test_closed_form_equals_iterative(solver):
     np.testing.assert_allclose(C_it, C_cf, atol=1e-6)
 
 
+def test_solvers_share_fmap_energy_default_weights():
+    """A weights dict without w_descr means w_descr = 1 (fmap_energy's default) for both iterative solvers."""
+    data = _random_data()
+    C_cf = js.fit_fmap_closed_form(data, 1.0, 0.05)
+    np.testing.assert_allclose(js.fit_fmap(data, {"w_lap": 0.05}), C_cf, atol=1e-6)
+    np.testing.assert_allclose(js.fit_fmap_jaxopt(data, {"w_lap": 0.05}), C_cf, atol=1e-6)
+
+
 def test_closed_form_with_operator_terms_equals_iterative():
     rng = np.random.default_rng(7)
     base = _random_data()
