@@ -434,8 +434,9 @@ def effective_weights(
     if weights[3] and (data.orient1 is None or data.orient2 is None):
         raise ValueError("w_orient > 0 needs data.orient1 and data.orient2 (jaxspectral.orientation_operators)")
     present = tuple(bool(w) for w in weights)
-    out = _effective_weights_jit(data, jnp.asarray(weights, data.A.dtype), present=present)
-    return {key: float(val) for key, val in out.items()}
+    dtype = jax.dtypes.canonicalize_dtype(data.A.dtype)  # float32 when x64 is off, whatever the input arrays
+    out = _effective_weights_jit(data, jnp.asarray(weights, dtype), present=present)
+    return {name: float(out[name]) for name in _WEIGHT_NAMES if name in out}  # in the order of the arguments
 
 
 _WEIGHT_NAMES = ("w_descr", "w_lap", "w_comm", "w_orient")
@@ -447,7 +448,8 @@ def _scaled_weights(data: FmapData, weights: Array, present: tuple[bool, bool, b
     A, B = data.A, data.B
     k1, k2 = A.shape[0], B.shape[0]
     m = min(k1, k2)
-    tiny = jnp.finfo(A.dtype).tiny
+    # floor of every size: weights / total <= 1, so the scaled weights stay finite (at most 1e300 / 1e30)
+    tiny = 1e-300 if A.dtype == jnp.float64 else 1e-30
 
     def peff(F):
         g = F[1:].T @ F[1:]
@@ -457,9 +459,15 @@ def _scaled_weights(data: FmapData, weights: Array, present: tuple[bool, bool, b
     p_eff = jnp.maximum(0.5 * (peff(A) + peff(B)), 1e-12)
 
     def op_size(o1, o2):
-        tr = (k2 * jnp.sum(o1**2) + k1 * jnp.sum(o2**2)
-              - 2 * jnp.sum(jnp.trace(o1, axis1=1, axis2=2) * jnp.trace(o2, axis1=1, axis2=2)))
-        return jnp.maximum(jnp.maximum(tr, 0.0) * m / (k1 * k2) / p_eff, tiny)
+        # k2 ||X||^2 + k1 ||Y||^2 - 2 tr X tr Y summed over the operators, written as a sum of non-negative terms
+        # (trace-free parts and the difference of the mean diagonals a = tr X / k1, b = tr Y / k2): the direct form
+        # cancels to ~1e-3 of its terms on near-commuting pairs, which float32 cannot resolve
+        a = jnp.trace(o1, axis1=1, axis2=2) / k1
+        b = jnp.trace(o2, axis1=1, axis2=2) / k2
+        tr = (k2 * jnp.sum((o1 - a[:, None, None] * jnp.eye(k1, dtype=o1.dtype)[None]) ** 2)
+              + k1 * jnp.sum((o2 - b[:, None, None] * jnp.eye(k2, dtype=o2.dtype)[None]) ** 2)
+              + k1 * k2 * jnp.sum((a - b) ** 2))
+        return jnp.maximum(tr * m / (k1 * k2) / p_eff, tiny)
 
     total = jnp.sum(weights)
     sizes = {

@@ -15,6 +15,7 @@ from ._conversions import fmap_to_p2p
 from ._descriptors import hks, hks_landmarks, hks_times, normalize_descriptors, wks, wks_energies, wks_landmarks
 from ._eigsh import eigsh
 from ._fmaps import (
+    _WEIGHT_NAMES,
     FmapData,
     _closed_form,
     _scaled_weights,
@@ -185,11 +186,11 @@ def match(
     oversample : float
         ZoomOut's and ICP's mesh-2 basis size relative to mesh 1's (1.0: plain, square refinement).
     lowpass : float
-        ZoomOut's nearest-neighbour coordinates above the fitted map's size are weighted by ``(lambda2_k2 /
-        lambda2_j) ** lowpass`` (:func:`jaxspectral.zoomout_lowpass_weights`; 0: plain ZoomOut). The frequencies
-        the fit did not constrain count less, so the error stops growing with ``k_final``: cat -> lion error x1000
-        at k_final = 50 / 100 / 200 is 19.9 / 19.8 / 28.0 with 1 (the default), 19.8 / 21.1 / 33.3 with 0
-        (``benchmarks/RESULTS.md``).
+        ZoomOut's nearest-neighbour coordinates are weighted by ``(lambda2_r / max(lambda2_j, lambda2_r)) **
+        lowpass`` with ``r = zoomout_k2(k, oversample)`` (:func:`jaxspectral.zoomout_lowpass_weights`; 0: plain
+        ZoomOut): the frequencies above the fitted map's size, which the fit did not constrain, count less, and the
+        error grows far less with ``k_final``: cat -> lion error x1000 at k_final = 50 / 100 / 200 is 19.9 / 19.8 /
+        28.0 with 1 (the default), 19.8 / 21.1 / 33.3 with 0 (``benchmarks/RESULTS.md``).
     nn_dtype : dtype or None
         Precision of the nearest-neighbour scores of the p2p conversions (:func:`jaxspectral.nearest_neighbors`):
         float32 by default (half the time; cat -> lion errors unchanged to 0.01), ``None`` for the working dtype.
@@ -208,8 +209,8 @@ def match(
                       ("subsample_step", subsample_step)):
         if not isinstance(val, int | np.integer) or val < 1:
             raise ValueError(f"{name} must be a positive int; got {val!r}")
-    if not (isinstance(lowpass, int | float) and lowpass >= 0):
-        raise ValueError(f"lowpass must be a non-negative number (0: plain ZoomOut); got {lowpass!r}")
+    if isinstance(lowpass, bool) or not (isinstance(lowpass, int | float | np.number) and 0 <= lowpass < np.inf):
+        raise ValueError(f"lowpass must be a finite non-negative number (0: plain ZoomOut); got {lowpass!r}")
     lowpass = float(lowpass)
     if not oversample >= 1.0:
         raise ValueError(f"oversample must be >= 1 (mesh 2's basis size relative to mesh 1's); got {oversample}")
@@ -233,7 +234,7 @@ def match(
     present = tuple(w > 0 for w in weights)
     fit_static = {"k": k, "present": present, "nn_dtype": nn_dtype}
     ref_static = {"refine": refine, "k_final": k_final if refine == "zoomout" else k, "oversample": oversample,
-                  "nn_dtype": nn_dtype, "lowpass": lowpass}
+                  "nn_dtype": nn_dtype, "lowpass": lowpass if refine == "zoomout" else 0.0}
     prep1 = jax.block_until_ready(prepare(mesh1, lms[0], **static))
     prep2 = jax.block_until_ready(prepare(mesh2, lms[1], **static))
     (mesh1, M1, ev1, U1, d1, A, X1, G1), (mesh2, M2, ev2, U2, d2, B, X2, G2) = prep1, prep2
@@ -248,7 +249,7 @@ def match(
         C0 = jnp.zeros((k, k), A.dtype).at[0, 0].set(sign * jnp.sqrt(jnp.sum(M2.diag) / jnp.sum(M1.diag)))
         C = fit_fmap(data, w, C0=C0)
         p2p_fit = jax.block_until_ready(fmap_to_p2p(C, U1, U2, score_dtype=nn_dtype))
-    w = {key: float(val) for key, val in w.items()}
+    w = {name: float(w[name]) for name in _WEIGHT_NAMES if name in w}  # in the order of the weights argument
     timings["fit"] = time.perf_counter() - t0 - timings["preprocess"]
     if refine is None:
         Cr, p2p = C, p2p_fit

@@ -12,6 +12,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._conversions import fmap_to_p2p, nearest_neighbors
@@ -79,19 +80,23 @@ def zoomout_lowpass_weights(
     starting map's size: ``(lambda2_r / max(lambda2_j, lambda2_r)) ** lowpass`` for ``j < k2_end =
     zoomout_k2(k_end, oversample)``, with ``r = zoomout_k2(k, oversample)`` and ``k`` the starting map's size.
 
-    Weights are 1 on the first ``r`` mesh-2 frequencies (those a descriptor fit constrained) and decay as
-    ``lambda^-lowpass`` above, so the nearest-neighbour search trusts the frequencies only ZoomOut matched less.
-    On a non-isometric pair this stops the error from growing with ``k_end`` (cat -> lion, ``lowpass = 1``:
-    19.9 at k = 50, 19.8 at 100; unweighted 19.8 and 21.1; ``benchmarks/RESULTS.md``). ``evals2`` (ascending,
-    at least ``k2_end`` of them) are mesh 2's eigenvalues.
+    Weights are 1 up to mesh-2 index ``r`` (the functions the first oversampled ZoomOut step uses, and the next) and
+    decay as ``lambda^-lowpass`` above, so the nearest-neighbour search trusts the frequencies that only ZoomOut
+    matched less. On a non-isometric pair this keeps the error from growing with ``k_end`` up to ~2-3 times ``k``
+    (cat -> lion, k = 35, ``lowpass = 1``: 19.9 at k_end = 50, 19.8 at 100, 28.0 at 200; unweighted 19.8, 21.1, 33.3;
+    ``benchmarks/RESULTS.md``). ``evals2`` (ascending, at least ``k2_end`` of them) are mesh 2's eigenvalues; if
+    ``lambda2_r <= 0`` (a mesh with more than ``r`` components) the weights are all 1.
     """
-    k2, k2_end = zoomout_k2(k, oversample), zoomout_k2(k_end, oversample)
+    if isinstance(lowpass, bool) or not (isinstance(lowpass, int | float | np.number) and 0 <= lowpass < np.inf):
+        raise ValueError(f"lowpass must be a finite non-negative number (0: no damping); got {lowpass!r}")
     if k > k_end:
         raise ValueError(f"the starting map's size k = {k} exceeds k_end = {k_end}")
+    k2, k2_end = zoomout_k2(k, oversample), zoomout_k2(k_end, oversample)
     if evals2.shape[0] < k2_end:
         raise ValueError(f"zoomout_lowpass_weights needs {k2_end} eigenvalues of mesh 2; got {evals2.shape[0]}")
     ref = evals2[min(k2, k2_end - 1)]  # k == k_end: all weights 1
-    return (ref / jnp.maximum(evals2[:k2_end], ref)) ** lowpass
+    ratio = jnp.where(ref > 0, ref / jnp.maximum(evals2[:k2_end], ref), 1.0)
+    return ratio ** float(lowpass)
 
 
 @partial(jax.jit, static_argnames=("k_end", "step", "adjoint", "oversample", "nn_dtype"))

@@ -300,7 +300,7 @@ def test_zoomout_lowpass_weights():
     w = js.zoomout_lowpass_weights(ev, 10, 50, oversample=1.2, lowpass=1.0)
     r = js.zoomout_k2(10, 1.2)
     assert w.shape == (js.zoomout_k2(50, 1.2),)
-    np.testing.assert_array_equal(w[: r + 1], 1.0)  # the fitted frequencies (and the zero one) keep weight 1
+    np.testing.assert_array_equal(w[: r + 1], 1.0)  # weight 1 up to index r = zoomout_k2(k), damped above
     np.testing.assert_allclose(w[r + 1:], ev[r] / ev[r + 1: w.shape[0]], rtol=1e-15)
     np.testing.assert_allclose(js.zoomout_lowpass_weights(ev, 10, 50, 1.2, lowpass=2.0), w**2, rtol=1e-14)
     np.testing.assert_array_equal(js.zoomout_lowpass_weights(ev, 50, 50, 1.2), 1.0)  # nothing above the start
@@ -308,6 +308,12 @@ def test_zoomout_lowpass_weights():
         js.zoomout_lowpass_weights(ev[:40], 10, 50, 1.2)
     with pytest.raises(ValueError, match="exceeds k_end"):
         js.zoomout_lowpass_weights(ev, 60, 50)
+    for bad in (-1.0, np.inf, True):
+        with pytest.raises(ValueError, match="finite non-negative number"):
+            js.zoomout_lowpass_weights(ev, 10, 50, 1.2, lowpass=bad)
+    np.testing.assert_allclose(js.zoomout_lowpass_weights(ev, 10, 50, 1.2, lowpass=np.float32(1.0)), w, rtol=1e-7)
+    # lambda2_r <= 0 (more than r components): no damping rather than negative or NaN weights
+    np.testing.assert_array_equal(js.zoomout_lowpass_weights(jnp.zeros(80).at[40:].set(1.0), 10, 50, 1.2), 1.0)
 
 
 def test_match_refinement_is_zoomout_with_lowpass_weights():
@@ -322,7 +328,7 @@ def test_match_refinement_is_zoomout_with_lowpass_weights():
                           nn_dtype=jnp.float32)
         np.testing.assert_allclose(res.fmap_12, C, atol=1e-10)
         np.testing.assert_array_equal(res.p2p_21, p)
-    with pytest.raises(ValueError, match="lowpass must be a non-negative number"):
+    with pytest.raises(ValueError, match="lowpass must be a finite non-negative number"):
         js.match(m1, m2, lowpass=-1.0, **kw)
 
 
@@ -352,12 +358,32 @@ def test_effective_weights_formula():
     expect = {"w_descr": 1.0 / total / (m * np.sum(A[1:] ** 2) / k1 / pe),
               "w_lap": 1e-2 / total / (m * np.sum(mask) / (k1 * k2)),
               "w_comm": 1e-1 / total / op(X, Y), "w_orient": 1e-1 / total / op(G, H)}
-    assert set(w) == set(expect)
+    assert list(w) == list(expect)  # in the order of the arguments
     for key, val in expect.items():
         assert w[key] == pytest.approx(val, rel=1e-12), key
     assert set(js.effective_weights(data, 1.0, 0.0, 1e-1)) == {"w_descr", "w_comm"}  # zero weights are left out
     with pytest.raises(ValueError, match="w_orient > 0 needs"):
         js.effective_weights(data._replace(orient1=None), 1.0, 0.0, 0.0, 1.0)
+    # degenerate data (a single basis function: A[1:] is empty) gives large finite weights, not inf
+    one = js.FmapData(jnp.ones((1, 3)), jnp.ones((1, 3)), jnp.zeros((1, 1)), jnp.ones((2, 1, 1)), jnp.ones((2, 1, 1)))
+    for dtype in (jnp.float64, jnp.float32):
+        d = jax.tree.map(lambda x, dt=dtype: x.astype(dt), one)
+        assert all(np.isfinite(v) and v > 0 for v in js.effective_weights(d, 0.5, 0.1, 0.1).values())
+
+
+def test_effective_weights_float32_near_commuting_operators():
+    """The commutativity normaliser of near-commuting operator pairs (a large cancellation in
+    k2 ||X||^2 + k1 ||Y||^2 - 2 tr X tr Y) agrees between float32 and float64."""
+    rng = np.random.default_rng(1)
+    k, q = 12, 4
+    X = 10.0 * np.eye(k)[None] + 0.01 * rng.standard_normal((q, k, k))  # dominated by the identity
+    Y = 10.0 * np.eye(k)[None] + 0.01 * rng.standard_normal((q, k, k))
+    A, B = rng.standard_normal((k, 20)), rng.standard_normal((k, 20))
+    w = {}
+    for dtype in (np.float64, np.float32):
+        data = js.FmapData(*(jnp.asarray(x, dtype) for x in (A, B, np.ones((k, k)), X, Y)))
+        w[dtype] = js.effective_weights(data, 1.0, 0.0, 0.1)
+    assert w[np.float32]["w_comm"] == pytest.approx(w[np.float64]["w_comm"], rel=1e-5)
 
 
 def test_gradients_through_refinement_on_every_backend():
