@@ -312,7 +312,17 @@ def fit_fmap(
     C0 = jnp.zeros((k2, k1), data.A.dtype) if C0 is None else jnp.asarray(C0, data.A.dtype)
     # the terms present are static, their weights traced: one compiled solve per problem shape, reused
     w = {key: jnp.asarray(val, data.A.dtype) for key, val in weights.items() if key != "w_l21" and not _is_zero(val)}
-    return _fit_impl(data, w, C0, solver, float(rtol), float(atol), int(max_steps))
+    try:
+        return _fit_impl(data, w, C0, solver, float(rtol), float(atol), int(max_steps))
+    except eqx.EquinoxRuntimeError as err:  # raised at dispatch (not under an outer jit, where it stays optimistix's)
+        if "maximum number of steps" not in str(err):
+            raise
+        raise RuntimeError(
+            f"fit_fmap(solver={solver!r}) stopped at max_steps = {max_steps} without meeting rtol = {rtol:g}, "
+            f"atol = {atol:g}: the energy is probably ill-conditioned (e.g. fewer independent descriptors than the "
+            f"map's {k1} columns, held only by a small Laplacian term). Use fit_fmap_closed_form (exact), "
+            "solver='bfgs', more descriptors, or a larger max_steps"
+        ) from err
 
 
 def _weighted_energy(C: Array, data: FmapData, w: dict[str, Array]) -> Array:

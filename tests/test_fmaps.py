@@ -59,6 +59,12 @@ def test_solvers_share_fmap_energy_default_weights():
     np.testing.assert_allclose(js.fit_fmap_jaxopt(data, {"w_lap": 0.05}), C_cf, atol=1e-6)
 
 
+def test_fit_fmap_max_steps_error_names_the_remedies():
+    data = _random_data()
+    with pytest.raises(RuntimeError, match="stopped at max_steps = 3 .* fit_fmap_closed_form"):
+        js.fit_fmap(data, {"w_descr": 1.0, "w_lap": 0.05}, max_steps=3)
+
+
 def test_closed_form_with_operator_terms_equals_iterative():
     rng = np.random.default_rng(7)
     base = _random_data()
