@@ -300,18 +300,13 @@ def fit_fmap(
         Quasi-Newton minimisers on the energy, or least-squares solvers on its residual form
         (all terms are sums of squares).
     """
-    weights = {"w_descr": 1.0, **({} if weights is None else dict(weights))}  # fmap_energy's defaults
-    if not _is_zero(weights.get("w_l21", 0.0)):
+    if weights is not None and not _is_zero(weights.get("w_l21", 0.0)):
         raise ValueError("the 2,1-norm term is not smooth: use fit_fmap_jaxopt(..., w_l21=...) (proximal gradient)")
-    unknown = set(weights) - {"w_descr", "w_lap", "w_comm", "w_orient", "w_orth", "w_l21"}
-    if unknown:
-        raise ValueError(f"unknown weights {sorted(unknown)}; expected w_descr, w_lap, w_comm, w_orient, w_orth")
     if solver not in ("lbfgs", "bfgs", "gauss_newton", "levenberg_marquardt"):
         raise ValueError(f"unknown solver {solver!r}")
     k1, k2 = data.A.shape[0], data.B.shape[0]
     C0 = jnp.zeros((k2, k1), data.A.dtype) if C0 is None else jnp.asarray(C0, data.A.dtype)
-    # the terms present are static, their weights traced: one compiled solve per problem shape, reused
-    w = {key: jnp.asarray(val, data.A.dtype) for key, val in weights.items() if key != "w_l21" and not _is_zero(val)}
+    w = _solver_weights(weights, data.A.dtype, extra=("w_l21",))
     try:
         return _fit_impl(data, w, C0, solver, float(rtol), float(atol), int(max_steps))
     except eqx.EquinoxRuntimeError as err:  # raised at dispatch (not under an outer jit, where it stays optimistix's)
@@ -323,6 +318,18 @@ def fit_fmap(
             f"map's {k1} columns, held only by a small Laplacian term). Use fit_fmap_closed_form (exact), "
             "solver='bfgs', more descriptors, or a larger max_steps"
         ) from err
+
+
+def _solver_weights(weights: dict | None, dtype, extra: tuple[str, ...] = (), hint: str = "") -> dict[str, Array]:
+    """The iterative solvers' weights: :func:`fmap_energy`'s defaults (``w_descr`` 1) updated by ``weights``,
+    unknown names refused (``extra`` names are allowed and left out), Python zeros dropped (the terms present are
+    static), the rest as traced arrays of ``dtype``: one compiled solve per problem shape, differentiable in the
+    weights."""
+    weights = {"w_descr": 1.0, **({} if weights is None else dict(weights))}
+    unknown = set(weights) - {"w_descr", "w_lap", "w_comm", "w_orient", "w_orth", *extra}
+    if unknown:
+        raise ValueError(f"unknown weights {sorted(unknown)}; expected w_descr, w_lap, w_comm, w_orient, w_orth{hint}")
+    return {key: jnp.asarray(val, dtype) for key, val in weights.items() if key not in extra and not _is_zero(val)}
 
 
 def _weighted_energy(C: Array, data: FmapData, w: dict[str, Array]) -> Array:
@@ -386,16 +393,9 @@ def fit_fmap_jaxopt(
     """Minimise the energy with jaxopt (archived upstream; imported lazily here only): ``LBFGS`` for smooth
     energies, ``ProximalGradient`` with the group-lasso prox (columns as groups) when ``w_l21 > 0``.
     Differentiable by jaxopt's implicit differentiation."""
-    weights = {"w_descr": 1.0, **({} if weights is None else dict(weights))}  # fmap_energy's defaults
-    unknown = set(weights) - {"w_descr", "w_lap", "w_comm", "w_orient", "w_orth"}
-    if unknown:
-        raise ValueError(f"unknown weights {sorted(unknown)}; expected w_descr, w_lap, w_comm, w_orient, w_orth "
-                         "(the 2,1-norm weight is the w_l21 argument)")
+    w = _solver_weights(weights, data.A.dtype, hint=" (the 2,1-norm weight is the w_l21 argument)")
     k1, k2 = data.A.shape[0], data.B.shape[0]
     C0 = jnp.zeros((k2, k1), data.A.dtype) if C0 is None else jnp.asarray(C0, data.A.dtype)
-    # weights are traced arguments of module-level functions, so repeated calls reuse jaxopt's compiled loops and
-    # gradients with respect to the weights work; Python zeros drop their terms (static structure)
-    w = {key: jnp.asarray(val, data.A.dtype) for key, val in weights.items() if not _is_zero(val)}
     kind = "lbfgs" if _is_zero(w_l21) else "proximal"
     return _jaxopt_run(C0, jnp.asarray(w_l21, data.A.dtype), data, w, kind=kind, maxiter=int(maxiter), tol=float(tol))
 

@@ -17,17 +17,17 @@ from ._eigsh import eigsh
 from ._fmaps import (
     _WEIGHT_NAMES,
     FmapData,
-    _closed_form,
     _scaled_weights,
     descriptor_operators,
     effective_weights,
     fit_fmap,
+    fit_fmap_closed_form,
     laplacian_mask,
     orientation_operators,
 )
 from ._mesh import Mesh
 from ._operators import laplacian
-from ._refine import icp_refine, zoomout, zoomout_k2, zoomout_lowpass_weights
+from ._refine import check_lowpass, icp_refine, zoomout, zoomout_k2, zoomout_lowpass_weights
 
 __all__ = ["MatchResult", "match"]
 
@@ -108,8 +108,7 @@ def _fit_stage(prep1, prep2, weights, *, k, present, nn_dtype):
     (_, _, ev1, U1, _, A, X1, G1), (_, _, ev2, U2, _, B, X2, G2) = prep1, prep2
     data = FmapData(A, B, laplacian_mask(ev1[:k], ev2[:k], "resolvent"), X1, X2, G1, G2)
     w = _scaled_weights(data, weights, present)
-    C = _closed_form(data.A, data.B, data.lap_mask, w["w_descr"], w.get("w_lap", 0.0),
-                     tuple((w[name], X, Y) for name, X, Y in (("w_comm", X1, X2), ("w_orient", G1, G2)) if name in w))
+    C = fit_fmap_closed_form(data, *(w.get(name, 0.0) for name in _WEIGHT_NAMES))  # absent terms: Python 0, dropped
     return C, fmap_to_p2p(C, U1, U2, score_dtype=nn_dtype), w
 
 
@@ -209,9 +208,7 @@ def match(
                       ("subsample_step", subsample_step)):
         if not isinstance(val, int | np.integer) or val < 1:
             raise ValueError(f"{name} must be a positive int; got {val!r}")
-    if isinstance(lowpass, bool) or not (isinstance(lowpass, int | float | np.number) and 0 <= lowpass < np.inf):
-        raise ValueError(f"lowpass must be a finite non-negative number (0: plain ZoomOut); got {lowpass!r}")
-    lowpass = float(lowpass)
+    lowpass = check_lowpass(lowpass)
     if not oversample >= 1.0:
         raise ValueError(f"oversample must be >= 1 (mesh 2's basis size relative to mesh 1's); got {oversample}")
     lm = _check_landmarks(landmarks, mesh1.n_vertices, mesh2.n_vertices)

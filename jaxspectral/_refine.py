@@ -87,8 +87,7 @@ def zoomout_lowpass_weights(
     ``benchmarks/RESULTS.md``). ``evals2`` (ascending, at least ``k2_end`` of them) are mesh 2's eigenvalues; if
     ``lambda2_r <= 0`` (a mesh with more than ``r`` components) the weights are all 1.
     """
-    if isinstance(lowpass, bool) or not (isinstance(lowpass, int | float | np.number) and 0 <= lowpass < np.inf):
-        raise ValueError(f"lowpass must be a finite non-negative number (0: no damping); got {lowpass!r}")
+    lowpass = check_lowpass(lowpass)
     if k > k_end:
         raise ValueError(f"the starting map's size k = {k} exceeds k_end = {k_end}")
     k2, k2_end = zoomout_k2(k, oversample), zoomout_k2(k_end, oversample)
@@ -96,7 +95,14 @@ def zoomout_lowpass_weights(
         raise ValueError(f"zoomout_lowpass_weights needs {k2_end} eigenvalues of mesh 2; got {evals2.shape[0]}")
     ref = evals2[min(k2, k2_end - 1)]  # k == k_end: all weights 1
     ratio = jnp.where(ref > 0, ref / jnp.maximum(evals2[:k2_end], ref), 1.0)
-    return ratio ** float(lowpass)
+    return ratio**lowpass
+
+
+def check_lowpass(lowpass: Any) -> float:
+    """``lowpass`` as a float, or a ValueError unless it is a finite non-negative number (0: no damping)."""
+    if isinstance(lowpass, bool) or not (isinstance(lowpass, int | float | np.number) and 0 <= lowpass < np.inf):
+        raise ValueError(f"lowpass must be a finite non-negative number (0: plain ZoomOut); got {lowpass!r}")
+    return float(lowpass)
 
 
 @partial(jax.jit, static_argnames=("k_end", "step", "adjoint", "oversample", "nn_dtype"))
