@@ -17,8 +17,9 @@ Every map (ours and pyFM's) is scored with the same geodesic matrix: our heat me
 ``--no-pyfm``) pyFM's own (``TriMesh.geodesic_matrix``, the metric of the numbers in ``../shared/README.md``);
 mean geodesic error over lion vertices / sqrt(cat area) x 1000.
 
-Timings (float64, seconds): ours ``match`` first call (trace + compile + run: what a user waits for in a fresh
-process) and a second call (steady state), per stage; pyFM per stage (``TriMesh`` + ``preprocess``, ``fit``,
+Timings (float64, seconds): ours ``match`` first call (what a user waits for in a fresh process) and a second
+call (steady state), per stage, with the default engine (on the CPU: NumPy / SciPy, nothing compiled) and with
+``engine="jax"`` (trace + compile + run, then steady state); pyFM per stage (``TriMesh`` + ``preprocess``, ``fit``,
 ``icp_refine``, ``zoomout_refine``). The ratio asked for is ours first call (spectra, descriptors, fit,
 ZoomOut to 50) over pyFM's preprocess + fit + ZoomOut to 50. Results: ``benchmarks/results/match.json``.
 """
@@ -75,10 +76,14 @@ def _pyfm(cat_path: Path, lion_path: Path, lm: np.ndarray) -> tuple[dict, dict]:
 def _ours(cat: js.Mesh, lion: js.Mesh, lm: np.ndarray) -> tuple[dict, dict]:
     t: dict[str, float] = {}
     p2p: dict[str, np.ndarray] = {}
-    res = js.match(cat, lion, landmarks=lm)
+    res = js.match(cat, lion, landmarks=lm)  # the default engine on the CPU: NumPy / SciPy, nothing compiled
     t["first_call"] = dict(res.timings)
     res = js.match(cat, lion, landmarks=lm)
     t["second_call"] = dict(res.timings)
+    for call in ("first", "second"):  # the compiled JAX programs (the engine on other devices)
+        res_jax = js.match(cat, lion, landmarks=lm, engine="jax")
+        t[f"jax_{call}_call"] = dict(res_jax.timings)
+    t["engines_p2p_agreement"] = float(np.mean(np.asarray(res.p2p_21) == np.asarray(res_jax.p2p_21)))
     p2p["fit"], p2p["zoomout50"] = np.asarray(res.p2p_fit), np.asarray(res.p2p_21)
     M2 = js.laplacian(lion.replace(vertices=lion.vertices / np.sqrt(float(lion.total_area))))[1]
     b = (res.fmap_fit, res.evecs1, res.evecs2, M2)
@@ -143,6 +148,8 @@ def main(argv: list[str] | None = None) -> dict:
     if t_pyfm:
         ratios["pipeline_first_call_over_pyfm"] = first["total"] / t_pyfm["pipeline"]
         ratios["pipeline_second_call_over_pyfm"] = t_ours["second_call"]["total"] / t_pyfm["pipeline"]
+        for call in ("first", "second"):
+            ratios[f"jax_engine_{call}_call_over_pyfm"] = t_ours[f"jax_{call}_call"]["total"] / t_pyfm["pipeline"]
 
     cols = ("fit", "icp", "zoomout50", "zoomout100", "zoomout50_unweighted", "zoomout100_unweighted", "icp_plain",
             "zoomout50_plain", "zoomout100_plain")
@@ -153,7 +160,9 @@ def main(argv: list[str] | None = None) -> dict:
             print(f"  {who:37s} " + " ".join(f"{e[k]:7.1f}" if k in e else "      -" for k in cols))
     print("\ntimes (s)")
     for key, val in first.items():
-        print(f"  ours first call   {key:12s} {val:7.2f}   second call {t_ours['second_call'][key]:7.2f}")
+        print(f"  ours first call   {key:12s} {val:7.2f}   second call {t_ours['second_call'][key]:7.2f}   "
+              f"engine='jax': first {t_ours['jax_first_call'][key]:7.2f}  second {t_ours['jax_second_call'][key]:7.2f}")
+    print(f"  p2p maps of the two engines agree on {100 * t_ours['engines_p2p_agreement']:.2f}% of the vertices")
     for key in ("icp", "zoomout100"):  # the plain variants are timed the same way
         print(f"  ours {key:12s} first {t_ours[key + '_first']:7.2f}  steady {t_ours[key]:7.2f}")
     for key, val in t_pyfm.items():

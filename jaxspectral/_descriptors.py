@@ -14,7 +14,8 @@ References: Sun, Ovsjanikov & Guibas 2009 (HKS); Aubry, Schlickewei & Cremers 20
 from __future__ import annotations
 
 from functools import partial
-from typing import Literal
+from types import ModuleType
+from typing import Any, Literal
 
 import jax
 import jax.numpy as jnp
@@ -53,15 +54,16 @@ def _zero_rtol(dtype) -> float:
     return max(1e-8, 1e3 * float(jnp.finfo(dtype).eps))
 
 
-def nonzero_mask(evals: Float[Array, " k"]) -> Array:
+def nonzero_mask(evals: Float[Array, " k"], xp: ModuleType = jnp) -> Array:
     """Boolean (k,) mask of the eigenvalues above ``rtol * max(evals)``: not a nullspace eigenvalue. ``rtol`` is
-    ``1e-8`` in float64 and ``1.2e-4`` in float32 (round-off of the zero eigenvalue)."""
-    return evals > _zero_rtol(evals.dtype) * jnp.max(evals)
+    ``1e-8`` in float64 and ``1.2e-4`` in float32 (round-off of the zero eigenvalue). ``xp``: ``jax.numpy``
+    (default) or ``numpy``, as for the private helpers here (NumPy engine of :func:`jaxspectral.match`)."""
+    return evals > _zero_rtol(evals.dtype) * xp.max(evals)
 
 
-def _first_nonzero(evals: Array) -> Array:
+def _first_nonzero(evals: Array, xp: ModuleType = jnp) -> Array:
     """The smallest eigenvalue above the zero threshold (``lambda_1`` of a connected mesh)."""
-    return jnp.min(jnp.where(nonzero_mask(evals), evals, jnp.inf))
+    return xp.min(xp.where(nonzero_mask(evals, xp), evals, xp.inf))
 
 
 # -- heat kernel signature ---------------------------------------------------------------------------------------
@@ -71,13 +73,51 @@ def _first_nonzero(evals: Array) -> Array:
 def hks_times(evals: Float[Array, " k"], n_times: int = 100) -> Float[Array, " t"]:
     """Sun et al.'s time sampling: ``n_times`` log-spaced times from ``4 ln 10 / lambda_max`` to
     ``4 ln 10 / lambda_1`` (``lambda_1`` the first non-zero eigenvalue), as pyFM's ``auto_HKS``."""
-    lo = 4.0 * jnp.log(10.0) / jnp.max(evals)
-    hi = 4.0 * jnp.log(10.0) / _first_nonzero(evals)
-    return jnp.geomspace(lo, hi, n_times)
+    return _hks_times(evals, n_times)
 
 
-def _scale(coefs: Array, scaled: bool) -> Array:
-    return 1.0 / jnp.sum(coefs, axis=1) if scaled else jnp.ones(coefs.shape[0], coefs.dtype)
+def _hks_times(evals: Array, n_times: int, xp: ModuleType = jnp) -> Array:
+    lo = 4.0 * xp.log(10.0) / xp.max(evals)
+    hi = 4.0 * xp.log(10.0) / _first_nonzero(evals, xp)
+    return xp.geomspace(lo, hi, n_times)
+
+
+def _scale(coefs: Array, scaled: bool, xp: ModuleType = jnp) -> Array:
+    return 1.0 / xp.sum(coefs, axis=1) if scaled else xp.ones(coefs.shape[0], coefs.dtype)
+
+
+def _hks_coefs(evals: Array, times: Array, xp: ModuleType = jnp) -> Array:
+    return xp.exp(-times[:, None] * evals[None, :])  # (t, k)
+
+
+def _signature(evecs: Array, coefs: Array, scaled: bool, xp: ModuleType = jnp) -> Array:
+    """``sum_i coefs[s, i] phi_i(x)^2`` (n, s), columns divided by their coefficient sums if ``scaled``."""
+    return (evecs**2 @ coefs.T) * _scale(coefs, scaled, xp)[None, :]
+
+
+def _landmark_signature(evecs: Array, landmarks: Array, coefs: Array, scaled: bool, xp: ModuleType = jnp) -> Array:
+    """Column ``j * s + t`` is ``sum_i coefs[t, i] phi_i(landmark_j) phi_i(x)``, shape (n, p * s)."""
+    coefs = coefs * _scale(coefs, scaled, xp)[:, None]
+    weighted = evecs[landmarks][:, None, :] * coefs[None, :, :]  # (p, s, k)
+    return evecs @ weighted.reshape(-1, evecs.shape[1]).T  # one matrix product (NumPy's einsum would not use BLAS)
+
+
+def _signature_set(kind: str, evals: Array, evecs: Array, landmarks: Array | None, n_samples: int, step: int,
+                   xp: ModuleType = jnp) -> Array:
+    """:func:`jaxspectral.match`'s descriptors before normalisation: the scaled WKS (``kind="wks"``, ``n_samples``
+    energies) or HKS (``"hks"``, times) of every vertex, then the same from each landmark, every ``step``-th
+    column, shape (n, ceil((1 + p) n_samples / step))."""
+    if kind == "wks":
+        energies, sigma = _wks_energies(evals, n_samples, xp)
+        coefs = _wks_coefs(evals, energies, sigma, xp)
+    elif kind == "hks":
+        coefs = _hks_coefs(evals, _hks_times(evals, n_samples, xp), xp)
+    else:
+        raise ValueError(f"unknown descriptor {kind!r}; expected 'wks' or 'hks'")
+    d = [_signature(evecs, coefs, True, xp)]
+    if landmarks is not None:
+        d.append(_landmark_signature(evecs, landmarks, coefs, True, xp))
+    return xp.concatenate(d, axis=1)[:, ::step]
 
 
 @partial(jax.jit, static_argnames=("scaled",))
@@ -99,8 +139,7 @@ def hks(
     -------
     (n, t) array; equals ``pyFM.signatures.HKS_functions.HKS(evals, evecs, times, scaled)``.
     """
-    coefs = jnp.exp(-times[:, None] * evals[None, :])  # (t, k)
-    return (evecs**2 @ coefs.T) * _scale(coefs, scaled)[None, :]
+    return _signature(evecs, _hks_coefs(evals, times), scaled)
 
 
 @partial(jax.jit, static_argnames=("scaled",))
@@ -119,10 +158,7 @@ def hks_landmarks(
     -------
     (n, p * t) array.
     """
-    coefs = jnp.exp(-times[:, None] * evals[None, :])  # (t, k)
-    weighted = evecs[landmarks][:, None, :] * coefs[None, :, :]  # (p, t, k)
-    out = jnp.einsum("ptk,nk->ptn", weighted, evecs) * _scale(coefs, scaled)[None, :, None]
-    return out.reshape(-1, evecs.shape[0]).T
+    return _landmark_signature(evecs, landmarks, _hks_coefs(evals, times), scaled)
 
 
 @partial(jax.jit, static_argnames=("n_tau", "n_freq"))
@@ -168,17 +204,21 @@ def wks_energies(evals: Float[Array, " k"], n_energies: int = 100) -> tuple[Floa
     -------
     energies : (e,), sigma : scalar.
     """
-    e_min = jnp.log(_first_nonzero(evals))
-    e_max = jnp.log(jnp.max(evals))
+    return _wks_energies(evals, n_energies)
+
+
+def _wks_energies(evals: Array, n_energies: int, xp: ModuleType = jnp) -> tuple[Array, Array]:
+    e_min = xp.log(_first_nonzero(evals, xp))
+    e_max = xp.log(xp.max(evals))
     sigma = 7.0 * (e_max - e_min) / n_energies
-    return jnp.linspace(e_min + 2 * sigma, e_max - 2 * sigma, n_energies), sigma
+    return xp.linspace(e_min + 2 * sigma, e_max - 2 * sigma, n_energies), sigma
 
 
-def _wks_coefs(evals: Array, energies: Array, sigma) -> Array:
-    keep = nonzero_mask(evals)
-    loglam = jnp.log(jnp.where(keep, jnp.abs(evals), 1.0))
-    c = jnp.exp(-((energies[:, None] - loglam[None, :]) ** 2) / (2.0 * sigma**2))  # (e, k)
-    return jnp.where(keep[None, :], c, 0.0)
+def _wks_coefs(evals: Array, energies: Array, sigma, xp: ModuleType = jnp) -> Array:
+    keep = nonzero_mask(evals, xp)
+    loglam = xp.log(xp.where(keep, xp.abs(evals), 1.0))
+    c = xp.exp(-((energies[:, None] - loglam[None, :]) ** 2) / (2.0 * sigma**2))  # (e, k)
+    return xp.where(keep[None, :], c, 0.0)
 
 
 @partial(jax.jit, static_argnames=("scaled",))
@@ -198,8 +238,7 @@ def wks(
     -------
     (n, e) array.
     """
-    coefs = _wks_coefs(evals, energies, sigma)
-    return (evecs**2 @ coefs.T) * _scale(coefs, scaled)[None, :]
+    return _signature(evecs, _wks_coefs(evals, energies, sigma), scaled)
 
 
 @partial(jax.jit, static_argnames=("scaled",))
@@ -212,10 +251,7 @@ def wks_landmarks(
     scaled: bool = False,
 ) -> Float[Array, "n pe"]:
     """Wave kernel map from landmarks, column ``j * e + s`` for landmark j and energy s (pyFM's ``lm_WKS``)."""
-    coefs = _wks_coefs(evals, energies, sigma)
-    weighted = evecs[landmarks][:, None, :] * coefs[None, :, :]
-    out = jnp.einsum("pek,nk->pen", weighted, evecs) * _scale(coefs, scaled)[None, :, None]
-    return out.reshape(-1, evecs.shape[0]).T
+    return _landmark_signature(evecs, landmarks, _wks_coefs(evals, energies, sigma), scaled)
 
 
 # -- other spectral quantities ----------------------------------------------------------------------------------
@@ -374,7 +410,7 @@ def normalize_descriptors(
     if method == "l2_mass":
         if mass is None:
             raise ValueError("method='l2_mass' needs the mass matrix")
-        nrm2 = jnp.sum(descr * (mass @ descr), axis=0)
+        return _unit_mass_norm(descr, mass)
     elif method == "l2":
         nrm2 = jnp.sum(descr * descr, axis=0)
     elif method == "zscore":
@@ -386,8 +422,17 @@ def normalize_descriptors(
         return descr / jnp.where(m > 0, m, 1.0)[None, :]
     else:
         raise ValueError(f"unknown method {method!r}; expected 'l2_mass', 'l2', 'zscore' or 'max'")
+    return _divide_by_norm(descr, nrm2)
+
+
+def _divide_by_norm(descr: Array, nrm2: Array, xp: ModuleType = jnp) -> Array:
     ok = nrm2 > 0
-    return descr / jnp.where(ok, jnp.sqrt(jnp.where(ok, nrm2, 1.0)), 1.0)[None, :]
+    return descr / xp.where(ok, xp.sqrt(xp.where(ok, nrm2, 1.0)), 1.0)[None, :]
+
+
+def _unit_mass_norm(descr: Array, mass: Any, xp: ModuleType = jnp) -> Array:
+    """Columns scaled to unit ``mass``-norm (zero columns stay 0); ``mass`` a SymmetricSparse or a SciPy matrix."""
+    return _divide_by_norm(descr, xp.sum(descr * (mass @ descr), axis=0), xp)
 
 
 def subsample_columns(descr: Float[Array, "n t"], step: int = 1, n: int | None = None) -> Float[Array, "n s"]:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import hashlib
 from collections import OrderedDict
+from types import ModuleType
 from typing import Any, Literal, NamedTuple
 
 import equinox as eqx
@@ -94,14 +95,15 @@ def relative_residuals(
     return jnp.linalg.norm(r, axis=0) / ((jnp.abs(evals) + shift) * jnp.linalg.norm(mphi, axis=0))
 
 
-def _fix_signs(evecs: Array) -> Array:
+def _fix_signs(evecs: Array, xp: ModuleType = jnp) -> Array:
     """Sign convention: in every column, the first (lowest-index) entry whose magnitude is within 0.1% of the
     column's largest magnitude is positive. The tolerance makes the choice stable across solvers on symmetric
-    shapes, where the largest magnitude is attained at mirror vertices with opposite signs."""
-    a = jnp.abs(evecs)
-    idx = jnp.argmax(a >= (1.0 - 1e-3) * jnp.max(a, axis=0, keepdims=True), axis=0)
-    s = jnp.sign(evecs[idx, jnp.arange(evecs.shape[1])])
-    return evecs * jnp.where(s == 0, 1.0, s)[None, :]
+    shapes, where the largest magnitude is attained at mirror vertices with opposite signs. ``xp``: ``jax.numpy``
+    or ``numpy``."""
+    a = xp.abs(evecs)
+    idx = xp.argmax(a >= (1.0 - 1e-3) * xp.max(a, axis=0, keepdims=True), axis=0)
+    s = xp.sign(evecs[idx, xp.arange(evecs.shape[1])])
+    return evecs * xp.where(s == 0, 1.0, s)[None, :]
 
 
 # -- dense --------------------------------------------------------------------------------------------------------
@@ -136,13 +138,24 @@ def _csr(pattern: SparsityPattern, diag: np.ndarray, off: np.ndarray) -> scipy.s
 def _scipy_eigsh(cp, mp, k, sigma, cd, co, md, mo):
     Cs = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
     Ms = _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
-    v0 = np.ones(cp.n) + np.linspace(0.0, 1.0, cp.n)  # deterministic start vector
+    w, U = arpack_shift_invert(Cs, Ms, k, sigma)
+    return w.astype(cd.dtype), U.astype(cd.dtype)
+
+
+def arpack_shift_invert(
+    C: scipy.sparse.spmatrix, M: scipy.sparse.spmatrix, k: int, sigma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` eigenpairs of ``C phi = lambda M phi`` nearest ``sigma < 0`` (the smallest), ascending, by ARPACK
+    in shift-invert mode with a sparse Cholesky factor of ``C - sigma M``; float64 NumPy arrays (k,), (n, k).
+    The host solve behind ``eigsh(method="shift_invert")``, deterministic (fixed start vector)."""
+    n = C.shape[0]
+    v0 = np.ones(n) + np.linspace(0.0, 1.0, n)  # deterministic start vector
     # sigma < 0 (checked by eigsh): C - sigma M is positive definite, and a Cholesky factor (CHOLMOD when installed)
     # beats SciPy's LU (SuperLU with COLAMD), whose single-vector solves are ~2-3x slower on mesh Laplacians
-    opinv = factorize_spd(Cs - sigma * Ms).as_linear_operator()
-    w, U = scipy.sparse.linalg.eigsh(Cs.tocsc(), k=k, M=Ms.tocsc(), sigma=sigma, which="LM", v0=v0, OPinv=opinv)
+    opinv = factorize_spd(C - sigma * M).as_linear_operator()
+    w, U = scipy.sparse.linalg.eigsh(C.tocsc(), k=k, M=M.tocsc(), sigma=sigma, which="LM", v0=v0, OPinv=opinv)
     order = np.argsort(w)
-    return w[order].astype(cd.dtype), U[:, order].astype(cd.dtype)
+    return w[order], U[:, order]
 
 
 def _shift_invert(C: SymmetricSparse, M: SymmetricSparse, k: int, sigma: float) -> tuple[Array, Array]:

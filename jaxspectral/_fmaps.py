@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import warnings
 from functools import lru_cache, partial
+from types import ModuleType
 from typing import Literal, NamedTuple
 
 import equinox as eqx
@@ -20,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
+import scipy.linalg
 from jaxtyping import Array, Float
 
 from ._geometry import face_normals
@@ -77,12 +79,7 @@ def orientation_operators(
     del mass
     faces = jnp.asarray(mesh.topology.faces)
     n, p = descr.shape
-    basis, area = _gradient_basis(mesh.vertices, faces)  # (m, 3 corners, 3 dims), (m,)
-    nrm = face_normals(mesh.vertices, faces)  # (m, 3)
-    gd = jnp.einsum("mcd,mcp->mdp", basis, descr[faces])  # grad d, (m, 3, p)
-    rot = jnp.cross(nrm[:, :, None], gd, axisa=1, axisb=1, axisc=1)  # n x grad d, (m, 3, p)
-    Q = jnp.einsum("mdp,mcd->mcp", rot, basis) * (area / 3.0)[:, None, None]  # (m, 3 corners c', p)
-    Psi = jnp.sum(evecs[faces], axis=1)  # (m, k)
+    Q, Psi = _orientation_face_terms(mesh.vertices, faces, descr, evecs)
     # per vertex, the (face, corner) slots where it sits (host, static): the first few dense (padded), the rare
     # overflow of high-valence vertices as a COO list (padding to the largest valence, 22 on the cat, did 3.7x the
     # work of the mean valence 6)
@@ -109,6 +106,18 @@ def orientation_operators(
         return (evecs_t @ R.reshape(n, -1)).reshape(k, chunk, k).transpose(1, 2, 0)
 
     return jax.lax.map(one, (Q_v, Q_o)).reshape(-1, k, k)[:p]
+
+
+def _orientation_face_terms(vertices: Array, faces: Array, descr: Array, evecs: Array, xp: ModuleType = jnp):
+    """``Q[f, c', p] = (area_f / 3) <n_f x grad d_p, g_fc'>`` (m, 3, p) and ``Psi[f] = sum_c Phi[v_fc]`` (m, k) of
+    :func:`orientation_operators`; ``xp``: ``jax.numpy`` or ``numpy`` (NumPy engine of :func:`jaxspectral.match`)."""
+    basis, area = _gradient_basis(vertices, faces, xp)  # (m, 3 corners, 3 dims), (m,)
+    nrm = face_normals(vertices, faces, xp)  # (m, 3)
+    # batched products rather than einsums: the same contraction in XLA, and BLAS-backed in NumPy
+    gd = xp.matmul(basis.transpose(0, 2, 1), descr[faces])  # grad d, (m, 3, p): sum_c basis[m, c, d] d[v_mc, p]
+    rot = xp.cross(nrm[:, :, None], gd, axisa=1, axisb=1, axisc=1)  # n x grad d, (m, 3, p)
+    Q = xp.matmul(basis, rot) * (area / 3.0)[:, None, None]  # (m, 3 corners c', p): <n x grad d, g_c'>
+    return Q, xp.sum(evecs[faces], axis=1)
 
 
 def _vertex_face_slots(faces: np.ndarray, n: int):
@@ -138,11 +147,15 @@ def laplacian_mask(
         return (evals1[None, :] - evals2[:, None]) ** 2
     if kind != "resolvent":
         raise ValueError(f"unknown mask {kind!r}; expected 'standard' or 'resolvent'")
-    scale = jnp.maximum(jnp.max(jnp.abs(evals1)), jnp.max(jnp.abs(evals2)))
+    return _resolvent_mask(evals1, evals2, gamma)
+
+
+def _resolvent_mask(evals1: Array, evals2: Array, gamma, xp: ModuleType = jnp) -> Array:
+    scale = xp.maximum(xp.max(xp.abs(evals1)), xp.max(xp.abs(evals2)))
 
     def power(x):  # |x|^gamma with a zero (not NaN) derivative at a zero eigenvalue
-        t = jnp.abs(x) / scale
-        return jnp.where(t > 0, jnp.where(t > 0, t, 1.0) ** gamma, 0.0)
+        t = xp.abs(x) / scale
+        return xp.where(t > 0, xp.where(t > 0, t, 1.0) ** gamma, 0.0)
 
     lg1, lg2 = power(evals1), power(evals2)
     re1, re2 = lg1 / (lg1**2 + 1), lg2 / (lg2**2 + 1)
@@ -252,28 +265,32 @@ def fit_fmap_closed_form(
 
 @jax.jit
 def _closed_form(A, B, lap_mask, w_descr, w_lap, ops) -> Array:
+    return _closed_form_solve(A, B, lap_mask, w_descr, w_lap, ops)
+
+
+def _closed_form_solve(A, B, lap_mask, w_descr, w_lap, ops, xp: ModuleType = jnp) -> Array:
+    """The solves of :func:`fit_fmap_closed_form` (``ops``: (w, X, Y) triples); ``xp``: ``jax.numpy`` or ``numpy``."""
     k1, k2 = A.shape[0], B.shape[0]
     AAt = A @ A.T  # (k1, k1)
     rhs = w_descr * (B @ A.T)  # (k2, k1)
-    mask = jnp.zeros_like(rhs) if lap_mask is None else lap_mask
-    if not ops:
-
-        def row(m_i, r_i):
-            return jnp.linalg.solve(w_descr * AAt + w_lap * jnp.diag(m_i), r_i)
-
-        return jax.vmap(row)(mask, rhs)
+    mask = xp.zeros_like(rhs) if lap_mask is None else lap_mask
+    if not ops:  # one (k1, k1) system per row of C, batched
+        systems = w_descr * AAt[None] + w_lap * mask[:, :, None] * xp.eye(k1, dtype=AAt.dtype)[None]
+        return xp.linalg.solve(systems, rhs[:, :, None])[:, :, 0]
     right = w_descr * AAt  # (k1, k1): acts on the column index
-    left = jnp.zeros((k2, k2), AAt.dtype)  # acts on the row index
-    cross = jnp.zeros((k2, k1, k2, k1), AAt.dtype)  # [i, j, i', j']
+    left = xp.zeros((k2, k2), AAt.dtype)  # acts on the row index
+    cross = xp.zeros((k2, k1, k2, k1), AAt.dtype)  # [i, j, i', j']
     for w, X, Y in ops:
-        right = right + w * jnp.einsum("qab,qcb->ac", X, X)
-        left = left + w * jnp.einsum("qba,qbc->ac", Y, Y)
-        cross = cross + w * (jnp.einsum("qac,qbd->abcd", Y, X) + jnp.einsum("qca,qdb->abcd", Y, X))
-    H = (jnp.einsum("ac,bd->abcd", jnp.eye(k2, dtype=AAt.dtype), right)
-         + jnp.einsum("ac,bd->abcd", left, jnp.eye(k1, dtype=AAt.dtype)) - cross)
-    H = H.reshape(k2 * k1, k2 * k1) + jnp.diag(w_lap * mask.ravel())
+        right = right + w * xp.einsum("qab,qcb->ac", X, X)
+        left = left + w * xp.einsum("qba,qbc->ac", Y, Y)
+        # "qac,qbd->abcd" and "qca,qdb->abcd" as products over q (NumPy's einsum would loop without BLAS)
+        YX = xp.tensordot(Y, X, axes=(0, 0))  # [a, c, b, d] = sum_q Y[q, a, c] X[q, b, d]
+        cross = cross + w * (YX.transpose(0, 2, 1, 3) + YX.transpose(1, 3, 0, 2))
+    H = (xp.kron(xp.eye(k2, dtype=AAt.dtype), right) + xp.kron(left, xp.eye(k1, dtype=AAt.dtype))
+         - cross.reshape(k2 * k1, k2 * k1) + xp.diag(w_lap * mask.ravel()))
     H = 0.5 * (H + H.T)
-    c = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(H), rhs.ravel())
+    linalg = jax.scipy.linalg if xp is jnp else scipy.linalg
+    c = linalg.cho_solve(linalg.cho_factor(H), rhs.ravel())
     return c.reshape(k2, k1)
 
 
@@ -452,37 +469,40 @@ def effective_weights(
 _WEIGHT_NAMES = ("w_descr", "w_lap", "w_comm", "w_orient")
 
 
-def _scaled_weights(data: FmapData, weights: Array, present: tuple[bool, bool, bool, bool]) -> dict[str, Array]:
+def _scaled_weights(
+    data: FmapData, weights: Array, present: tuple[bool, bool, bool, bool], xp: ModuleType = jnp
+) -> dict[str, Array]:
     """Traceable core of :func:`effective_weights`: ``weights`` (4,) array (descr, lap, comm, orient), ``present``
-    (static) which of them are non-zero; returns scalar arrays for the present terms (descr always)."""
+    (static) which of them are non-zero; returns scalar arrays for the present terms (descr always). ``xp``:
+    ``jax.numpy`` or ``numpy`` (NumPy engine of :func:`jaxspectral.match`)."""
     A, B = data.A, data.B
     k1, k2 = A.shape[0], B.shape[0]
     m = min(k1, k2)
     # floor of every size: weights / total <= 1, so the scaled weights stay finite (at most 1e300 / 1e30)
-    tiny = 1e-300 if A.dtype == jnp.float64 else 1e-30
+    tiny = 1e-300 if A.dtype == np.float64 else 1e-30
 
     def peff(F):
         g = F[1:].T @ F[1:]
-        d = jnp.sum(g**2)
-        return jnp.where(d > 0, jnp.trace(g) ** 2 / jnp.where(d > 0, d, 1.0), 1.0)
+        d = xp.sum(g**2)
+        return xp.where(d > 0, xp.trace(g) ** 2 / xp.where(d > 0, d, 1.0), 1.0)
 
-    p_eff = jnp.maximum(0.5 * (peff(A) + peff(B)), 1e-12)
+    p_eff = xp.maximum(0.5 * (peff(A) + peff(B)), 1e-12)
 
     def op_size(o1, o2):
         # k2 ||X||^2 + k1 ||Y||^2 - 2 tr X tr Y summed over the operators, written as a sum of non-negative terms
         # (trace-free parts and the difference of the mean diagonals a = tr X / k1, b = tr Y / k2): the direct form
         # cancels to ~1e-3 of its terms on near-commuting pairs, which float32 cannot resolve
-        a = jnp.trace(o1, axis1=1, axis2=2) / k1
-        b = jnp.trace(o2, axis1=1, axis2=2) / k2
-        tr = (k2 * jnp.sum((o1 - a[:, None, None] * jnp.eye(k1, dtype=o1.dtype)[None]) ** 2)
-              + k1 * jnp.sum((o2 - b[:, None, None] * jnp.eye(k2, dtype=o2.dtype)[None]) ** 2)
-              + k1 * k2 * jnp.sum((a - b) ** 2))
-        return jnp.maximum(tr * m / (k1 * k2) / p_eff, tiny)
+        a = xp.trace(o1, axis1=1, axis2=2) / k1
+        b = xp.trace(o2, axis1=1, axis2=2) / k2
+        tr = (k2 * xp.sum((o1 - a[:, None, None] * xp.eye(k1, dtype=o1.dtype)[None]) ** 2)
+              + k1 * xp.sum((o2 - b[:, None, None] * xp.eye(k2, dtype=o2.dtype)[None]) ** 2)
+              + k1 * k2 * xp.sum((a - b) ** 2))
+        return xp.maximum(tr * m / (k1 * k2) / p_eff, tiny)
 
-    total = jnp.sum(weights)
+    total = xp.sum(weights)
     sizes = {
-        "w_descr": lambda: jnp.maximum(m * jnp.sum(A[1:] ** 2) / k1 / p_eff, tiny),
-        "w_lap": lambda: jnp.maximum(m * jnp.sum(data.lap_mask) / (k1 * k2), tiny),
+        "w_descr": lambda: xp.maximum(m * xp.sum(A[1:] ** 2) / k1 / p_eff, tiny),
+        "w_lap": lambda: xp.maximum(m * xp.sum(data.lap_mask) / (k1 * k2), tiny),
         "w_comm": lambda: op_size(data.ops1, data.ops2),
         "w_orient": lambda: op_size(data.orient1, data.orient2),
     }

@@ -8,7 +8,10 @@ cotangents.
 
 from __future__ import annotations
 
+from types import ModuleType
+
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float, Int
 
 __all__ = [
@@ -20,27 +23,31 @@ __all__ = [
     "vertex_normals",
 ]
 
-_NEXT = jnp.array([1, 2, 0])
-_PREV = jnp.array([2, 0, 1])
+# NumPy index constants: they index JAX and NumPy arrays alike (the ``xp`` argument of the functions below selects
+# the array library: ``jax.numpy`` by default, ``numpy`` for the host engine of :func:`jaxspectral.match`)
+_NEXT = np.array([1, 2, 0])
+_PREV = np.array([2, 0, 1])
 
 
 def _tiny(dtype) -> float:
     return float(jnp.finfo(dtype).tiny) ** 0.5
 
 
-def _safe_sqrt(x: Array) -> Array:
+def _safe_sqrt(x: Array, xp: ModuleType = jnp) -> Array:
     """sqrt with a finite gradient at 0 (returns 0 there, gradient 0)."""
     pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+    return xp.where(pos, xp.sqrt(xp.where(pos, x, 1.0)), 0.0)
 
 
-def _safe_normalize(x: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-    nrm2 = jnp.sum(x * x, axis=-1, keepdims=True)
+def _safe_normalize(x: Float[Array, "... 3"], xp: ModuleType = jnp) -> Float[Array, "... 3"]:
+    nrm2 = xp.sum(x * x, axis=-1, keepdims=True)
     ok = nrm2 > _tiny(x.dtype) ** 2
-    return jnp.where(ok, x / jnp.sqrt(jnp.where(ok, nrm2, 1.0)), 0.0)
+    return xp.where(ok, x / xp.sqrt(xp.where(ok, nrm2, 1.0)), 0.0)
 
 
-def squared_edge_lengths(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float[Array, "m 3"]:
+def squared_edge_lengths(
+    vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"], xp: ModuleType = jnp
+) -> Float[Array, "m 3"]:
     """Squared length of the edge opposite each corner.
 
     Parameters
@@ -49,6 +56,8 @@ def squared_edge_lengths(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]
         Vertex positions (any dimension ``d``; 3 for surfaces).
     faces : Array, int, shape (m, 3)
         Triangle vertex indices.
+    xp : module
+        ``jax.numpy`` (default) or ``numpy`` (NumPy arrays in and out), as for the other functions here.
 
     Returns
     -------
@@ -62,29 +71,29 @@ def squared_edge_lengths(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]
         d2 = 0.0
         for d in range(vertices.shape[1]):
             x = vertices[:, d]
-            diff = jnp.take(x, b) - jnp.take(x, a)
+            diff = xp.take(x, b) - xp.take(x, a)
             d2 = d2 + diff * diff
         out.append(d2)
-    return jnp.stack(out, axis=-1)
+    return xp.stack(out, axis=-1)
 
 
-def face_areas_from_squared_lengths(l2: Float[Array, "m 3"]) -> Float[Array, " m"]:
+def face_areas_from_squared_lengths(l2: Float[Array, "m 3"], xp: ModuleType = jnp) -> Float[Array, " m"]:
     """Triangle areas from squared edge lengths (Kahan's stable Heron formula).
 
     Returns 0 (with finite gradient) for degenerate triangles and for length triples violating the triangle
     inequality.
     """
-    x, y, z = (_safe_sqrt(l2[:, k]) for k in range(3))
+    x, y, z = (_safe_sqrt(l2[:, k], xp) for k in range(3))
     # three-element sorting network (a >= b >= c); cheaper than jnp.sort and with a cheaper backward pass
-    lo, hi = jnp.minimum(x, y), jnp.maximum(x, y)
-    c, mid = jnp.minimum(lo, z), jnp.maximum(lo, z)
-    b, a = jnp.minimum(mid, hi), jnp.maximum(mid, hi)
+    lo, hi = xp.minimum(x, y), xp.maximum(x, y)
+    c, mid = xp.minimum(lo, z), xp.maximum(lo, z)
+    b, a = xp.minimum(mid, hi), xp.maximum(mid, hi)
     prod = (a + (b + c)) * (c - (a - b)) * (c + (a - b)) * (a + (b - c))
-    return 0.25 * _safe_sqrt(prod)
+    return 0.25 * _safe_sqrt(prod, xp)
 
 
 def cotangents_from_squared_lengths(
-    l2: Float[Array, "m 3"], areas: Float[Array, " m"] | None = None
+    l2: Float[Array, "m 3"], areas: Float[Array, " m"] | None = None, xp: ModuleType = jnp
 ) -> Float[Array, "m 3"]:
     """Cotangent of the angle at each corner: ``cot_k = (l2_{k+1} + l2_{k+2} - l2_k) / (4 A)``.
 
@@ -93,17 +102,17 @@ def cotangents_from_squared_lengths(
     to allow them).
     """
     if areas is None:
-        areas = face_areas_from_squared_lengths(l2)
+        areas = face_areas_from_squared_lengths(l2, xp)
     num = l2[:, _NEXT] + l2[:, _PREV] - l2
-    scale = jnp.max(l2, axis=-1)
+    scale = xp.max(l2, axis=-1)
     ok = areas > _tiny(l2.dtype) * scale
-    denom = jnp.where(ok, 4.0 * areas, 1.0)
-    return jnp.where(ok[:, None], num / denom[:, None], 0.0)
+    denom = xp.where(ok, 4.0 * areas, 1.0)
+    return xp.where(ok[:, None], num / denom[:, None], 0.0)
 
 
-def _face_cross(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float[Array, "m 3"]:
+def _face_cross(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"], xp: ModuleType = jnp) -> Float[Array, "m 3"]:
     p = vertices[faces]
-    return jnp.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    return xp.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
 
 
 def face_areas(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float[Array, " m"]:
@@ -112,9 +121,9 @@ def face_areas(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float
     return 0.5 * _safe_sqrt(jnp.sum(x * x, axis=-1))
 
 
-def face_normals(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float[Array, "m 3"]:
+def face_normals(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"], xp: ModuleType = jnp) -> Float[Array, "m 3"]:
     """Unit face normals, right-handed with the face orientation; 0 for degenerate faces. Shape (m, 3)."""
-    return _safe_normalize(_face_cross(vertices, faces))
+    return _safe_normalize(_face_cross(vertices, faces, xp), xp)
 
 
 def vertex_normals(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> Float[Array, "n 3"]:

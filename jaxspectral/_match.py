@@ -11,8 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from . import _match_numpy as _numpy
 from ._conversions import fmap_to_p2p
-from ._descriptors import hks, hks_landmarks, hks_times, normalize_descriptors, wks, wks_energies, wks_landmarks
+from ._descriptors import _signature_set, normalize_descriptors
 from ._eigsh import eigsh
 from ._fmaps import (
     _WEIGHT_NAMES,
@@ -75,19 +76,8 @@ def _check_landmarks(landmarks, n1: int, n2: int) -> np.ndarray | None:
 
 @partial(jax.jit, static_argnames=("kind", "n_descr", "step"))
 def _descriptors(kind, evals, evecs, mass, lm, n_descr, step):
-    if kind == "wks":
-        e, s = wks_energies(evals, n_descr)
-        d = [wks(evals, evecs, e, s, scaled=True)]
-        if lm is not None:
-            d.append(wks_landmarks(evals, evecs, jnp.asarray(lm), e, s, scaled=True))
-    elif kind == "hks":
-        t = hks_times(evals, n_descr)
-        d = [hks(evals, evecs, t, scaled=True)]
-        if lm is not None:
-            d.append(hks_landmarks(evals, evecs, jnp.asarray(lm), t, scaled=True))
-    else:
-        raise ValueError(f"unknown descriptor {kind!r}; expected 'wks' or 'hks'")
-    return normalize_descriptors(jnp.concatenate(d, axis=1)[:, ::step], mass)
+    lm = None if lm is None else jnp.asarray(lm)
+    return normalize_descriptors(_signature_set(kind, evals, evecs, lm, n_descr, step), mass)
 
 
 def _prepare(mesh, lm, *, k_spec, k, k_descr, kind, n_descr, step, orient, normalize):
@@ -155,6 +145,7 @@ def match(
     oversample: float = 1.2,
     lowpass: float = 1.0,
     nn_dtype: Any = jnp.float32,
+    engine: Literal["auto", "jax", "numpy"] = "auto",
     verbose: bool = False,
 ) -> MatchResult:
     """Match two shapes with functional maps: ``fmap_12`` and ``p2p_21`` (mesh 2 -> mesh 1 vertices).
@@ -193,6 +184,13 @@ def match(
     nn_dtype : dtype or None
         Precision of the nearest-neighbour scores of the p2p conversions (:func:`jaxspectral.nearest_neighbors`):
         float32 by default (half the time; cat -> lion errors unchanged to 0.01), ``None`` for the working dtype.
+    engine : {"auto", "jax", "numpy"}
+        ``"jax"``: compiled JAX programs (any device; a first call per pair of mesh sizes compiles them, ~4 s on
+        the cat -> lion pair on 2 CPU cores). ``"numpy"``: the same pipeline and numerical kernels run by NumPy /
+        SciPy on the host (:mod:`jaxspectral._match_numpy`): nothing compiled, so a first call costs what a later one
+        does; float64 inside, results cast to the mesh dtype; the same maps to round-off (tests). ``"auto"``
+        (default): ``"numpy"`` on the CPU backend with the closed-form solver, else ``"jax"``. ``match`` is not
+        differentiable in either engine (p2p maps are discrete): use the functions it is built from for gradients.
 
     Returns
     -------
@@ -224,6 +222,17 @@ def match(
                          f"scale); got {weights}")
     if descriptor not in ("wks", "hks"):
         raise ValueError(f"unknown descriptor {descriptor!r}; expected 'wks' or 'hks'")
+    if engine == "auto":
+        engine = "numpy" if jax.default_backend() == "cpu" and solver == "closed_form" else "jax"
+    if engine not in ("jax", "numpy"):
+        raise ValueError(f"unknown engine {engine!r}; expected 'auto', 'jax' or 'numpy'")
+    if engine == "numpy" and solver != "closed_form":
+        raise ValueError(f"engine='numpy' solves the energy in closed form only; use engine='jax' for "
+                         f"solver={solver!r}")
+    if engine == "numpy":
+        return _match_numpy(mesh1, mesh2, lm, weights, refine, k_final, oversample, lowpass, nn_dtype, verbose, t0,
+                            k_spec=k_spec, k=k, k_descr=k_descr, kind=descriptor, n_descr=n_descr,
+                            step=subsample_step, orient=bool(weights[3]), normalize=area_normalize)
     static = {"k_spec": k_spec, "k": k, "k_descr": k_descr, "kind": descriptor, "n_descr": n_descr,
               "step": subsample_step, "orient": bool(weights[3]), "normalize": area_normalize}
     prepare, fit_stage, refine_stage = _programs(jax.default_backend())
@@ -254,7 +263,38 @@ def match(
         Cr, p2p = refine_stage(C, U1, U2, M2, ev2, **ref_static)
     p2p.block_until_ready()
     timings["refine"] = time.perf_counter() - t0 - sum(timings.values())
+    return _result(Cr, p2p, C, p2p_fit, ev1, U1, ev2, U2, d1, d2, w, timings, t0=t0, verbose=verbose)
+
+
+def _result(*fields, t0: float, verbose: bool) -> MatchResult:
+    timings = fields[-1]
     timings["total"] = time.perf_counter() - t0
     if verbose:
         print(" ".join(f"{key} {val:.2f} s" for key, val in timings.items()))
-    return MatchResult(Cr, p2p, C, p2p_fit, ev1, U1, ev2, U2, d1, d2, w, timings)
+    return MatchResult(*fields)
+
+
+def _match_numpy(mesh1, mesh2, lm, weights, refine, k_final, oversample, lowpass, nn_dtype, verbose, t0, **static):
+    """``match`` by the NumPy engine (arguments checked by ``match``); arrays returned as JAX arrays of the
+    meshes' dtype."""
+    timings: dict[str, float] = {}
+    side1 = _numpy.prepare(mesh1, None if lm is None else lm[:, 0], **static)
+    side2 = _numpy.prepare(mesh2, None if lm is None else lm[:, 1], **static)
+    timings["preprocess"] = time.perf_counter() - t0
+    nn = None if nn_dtype is None else np.dtype(nn_dtype)
+    C, p2p_fit, w = _numpy.fit(side1, side2, weights, static["k"], nn)
+    timings["fit"] = time.perf_counter() - t0 - timings["preprocess"]
+    if refine == "zoomout":
+        Cr, p2p = _numpy.zoomout(C, side1, side2, k_final, oversample, lowpass, nn)
+    elif refine == "icp":
+        Cr, p2p = _numpy.icp(C, side1, side2, oversample, nn)
+    else:
+        Cr, p2p = C, p2p_fit
+    timings["refine"] = time.perf_counter() - t0 - sum(timings.values())
+    dtype = mesh1.vertices.dtype
+
+    def out(x):
+        return jnp.asarray(x, jnp.int32 if x.dtype.kind == "i" else dtype)
+
+    arrays = (Cr, p2p, C, p2p_fit, side1.evals, side1.evecs, side2.evals, side2.evecs, side1.descr, side2.descr)
+    return _result(*map(out, arrays), w, timings, t0=t0, verbose=verbose)

@@ -18,6 +18,7 @@ on the boundary positions (cotangents of the faces touching the boundary), and g
 from __future__ import annotations
 
 from functools import partial
+from types import ModuleType
 from typing import TYPE_CHECKING, Any, Literal
 
 import jax
@@ -26,6 +27,8 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._geometry import (
+    _NEXT,
+    _PREV,
     _face_cross,
     _safe_normalize,
     _safe_sqrt,
@@ -61,8 +64,6 @@ __all__ = [
 
 MassType = Literal["lumped", "voronoi", "fem"]
 _MASS_TYPES = ("lumped", "voronoi", "fem")
-_NEXT = jnp.array([1, 2, 0])
-_PREV = jnp.array([2, 0, 1])
 
 
 def edge_pattern(topology: Topology) -> SparsityPattern:
@@ -258,16 +259,16 @@ def graph_laplacian(
     return SymmetricSparse(edge_pattern(topology), deg, -w)
 
 
-def _gradient_basis(vertices: Float[Array, "n 3"], faces: Array) -> tuple[Array, Array]:
-    """Per face: gradients of the three hat functions (m, 3, 3) and areas (m,)."""
+def _gradient_basis(vertices: Float[Array, "n 3"], faces: Array, xp: ModuleType = jnp) -> tuple[Array, Array]:
+    """Per face: gradients of the three hat functions (m, 3, 3) and areas (m,); ``xp``: ``jax.numpy`` or ``numpy``."""
     p = vertices[faces]
-    x = _face_cross(vertices, faces)
-    dbl = _safe_sqrt(jnp.sum(x * x, axis=-1))
-    nrm = _safe_normalize(x)
+    x = _face_cross(vertices, faces, xp)
+    dbl = _safe_sqrt(xp.sum(x * x, axis=-1), xp)
+    nrm = _safe_normalize(x, xp)
     e = p[:, _PREV] - p[:, _NEXT]  # edge opposite corner k, oriented k+1 -> k+2
     ok = dbl > 0
-    inv = jnp.where(ok, 1.0 / jnp.where(ok, dbl, 1.0), 0.0)
-    basis = jnp.cross(nrm[:, None, :], e) * inv[:, None, None]
+    inv = xp.where(ok, 1.0 / xp.where(ok, dbl, 1.0), 0.0)
+    basis = xp.cross(nrm[:, None, :], e) * inv[:, None, None]
     return basis, 0.5 * dbl
 
 

@@ -8,6 +8,7 @@ to its final size with zeros outside the current block, which leaves the nearest
 from __future__ import annotations
 
 from functools import partial
+from types import ModuleType
 from typing import Any
 
 import jax
@@ -93,8 +94,13 @@ def zoomout_lowpass_weights(
     k2, k2_end = zoomout_k2(k, oversample), zoomout_k2(k_end, oversample)
     if evals2.shape[0] < k2_end:
         raise ValueError(f"zoomout_lowpass_weights needs {k2_end} eigenvalues of mesh 2; got {evals2.shape[0]}")
+    return _lowpass_ratio(evals2, k2, k2_end, lowpass)
+
+
+def _lowpass_ratio(evals2: Array, k2: int, k2_end: int, lowpass: float, xp: ModuleType = jnp) -> Array:
+    """The weights of :func:`zoomout_lowpass_weights` after its checks; ``xp``: ``jax.numpy`` or ``numpy``."""
     ref = evals2[min(k2, k2_end - 1)]  # k == k_end: all weights 1
-    ratio = jnp.where(ref > 0, ref / jnp.maximum(evals2[:k2_end], ref), 1.0)
+    ratio = xp.where(ref > 0, ref / xp.maximum(evals2[:k2_end], ref), 1.0)
     return ratio**lowpass
 
 

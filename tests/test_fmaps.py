@@ -550,3 +550,60 @@ def test_cat_lion_reference_setting(cat, lion, shared_data):
     assert err(res.p2p_21) <= 21.8
     # and ZoomOut on to 100 is no worse than to 50 (without the low-pass: 19.8 -> 21.1; plain square ZoomOut 25.0)
     assert err(p_zo100) <= err(res.p2p_21)
+
+
+def test_numpy_engine_kernels_equal_the_jax_functions():
+    """The NumPy engine's Laplacian and operators (written for SciPy / BLAS) against the JAX functions."""
+    from jaxspectral import _match_numpy as host
+
+    m1, _, _ = _pair()
+    V, F = np.asarray(m1.vertices), np.asarray(m1.faces)
+    C, mass = host.cotangent_laplacian(V, F)
+    Cj, Mj = js.laplacian(m1)
+    np.testing.assert_allclose(C.toarray(), np.asarray(Cj.todense()), atol=1e-12)
+    np.testing.assert_allclose(mass, Mj.diag, rtol=1e-13)
+    _, U = js.spectrum(m1, 12)
+    d = js.normalize_descriptors(js.wks(*js.spectrum(m1, 30), *js.wks_energies(js.spectrum(m1, 30)[0], 9)), Mj)
+    ops, orient = js.descriptor_operators(d, U, Mj), js.orientation_operators(m1, d, U, Mj)
+    np.testing.assert_allclose(host.descriptor_operators(np.asarray(d), np.asarray(U), mass), ops,
+                               atol=1e-12 * float(jnp.max(jnp.abs(ops))))
+    np.testing.assert_allclose(host.orientation_operators(V, F, np.asarray(d), np.asarray(U)), orient,
+                               atol=1e-12 * float(jnp.max(jnp.abs(orient))))
+
+
+@pytest.mark.parametrize("kw", [
+    dict(),
+    dict(refine="icp", descriptor="hks"),
+    dict(refine=None, weights=(1.0, 1e-2, 1e-1, 0.0), area_normalize=False),
+    dict(weights=(1.0, 0.0, 0.0, 1e-1), lowpass=0.0, nn_dtype=None),
+])
+def test_match_engines_agree(kw):
+    """engine='numpy' (no compilation) and engine='jax' give the same maps, bases, descriptors and weights."""
+    m1, m2, gt = _pair()
+    lm = np.array([[int(gt[i]), i] for i in (0, 500, 1500)])
+    base = dict(landmarks=lm, k=12, k_final=20, k_descr=40, n_descr=30) | kw
+    a, b = js.match(m1, m2, engine="numpy", **base), js.match(m1, m2, engine="jax", **base)
+    np.testing.assert_array_equal(a.p2p_21, b.p2p_21)
+    np.testing.assert_array_equal(a.p2p_fit, b.p2p_fit)
+    for x, y in ((a.fmap_12, b.fmap_12), (a.fmap_fit, b.fmap_fit), (a.evecs1, b.evecs1), (a.evecs2, b.evecs2),
+                 (a.descr1, b.descr1), (a.descr2, b.descr2)):
+        assert x.shape == y.shape and x.dtype == y.dtype
+        np.testing.assert_allclose(x, y, atol=1e-8 * float(jnp.max(jnp.abs(y))))
+    np.testing.assert_allclose(a.evals1, b.evals1, rtol=1e-9, atol=1e-12)
+    assert a.weights.keys() == b.weights.keys()
+    # the resolvent mask takes |lambda|^0.5: the zero eigenvalue's round-off (~1e-15, differing between ARPACK and
+    # the dense solver the JAX engine picks on small meshes) enters w_lap's normaliser at ~3e-8
+    np.testing.assert_allclose(list(a.weights.values()), list(b.weights.values()), rtol=1e-6)
+    assert set(a.timings) == set(b.timings) == {"preprocess", "fit", "refine", "total"}
+
+
+def test_match_engine_choice():
+    m1, m2, _ = _pair()
+    m1f = js.Mesh(np.asarray(m1.vertices), m1.faces, dtype=np.float32)
+    m2f = js.Mesh(np.asarray(m2.vertices), m2.faces, dtype=np.float32)
+    res = js.match(m1f, m2f, k=10, k_final=14, k_descr=30, n_descr=20, engine="numpy")
+    assert res.fmap_12.dtype == res.evecs1.dtype == jnp.float32 and res.p2p_21.dtype == jnp.int32
+    with pytest.raises(ValueError, match="unknown engine 'torch'"):
+        js.match(m1, m2, engine="torch")
+    with pytest.raises(ValueError, match="closed form only"):
+        js.match(m1, m2, engine="numpy", solver="lbfgs")

@@ -1,0 +1,170 @@
+"""NumPy / SciPy engine of :func:`jaxspectral.match`: the same pipeline with nothing traced or compiled.
+
+A first call of ``match``'s JAX programs spends ~4 s of a 7 s run tracing and compiling (cat -> lion on 2 CPU
+cores, ``benchmarks/RESULTS.md``), and every new mesh compiles its own programs (the topology is static), while
+the arithmetic itself takes ~3 s. On the CPU this engine runs the same arithmetic with NumPy, SciPy's sparse
+matrices and ARPACK, at the steady-state speed from the first call. The numerical kernels are the JAX
+functions' own (their ``xp`` argument: Laplacian geometry, WKS / HKS, normalisation, the orientation term's
+per-face quantities, Laplacian mask, scale-free weights, closed-form solve, low-pass weights, ARPACK, the
+nearest-neighbour search); only the pieces that are JAX-specific there (scatters, vertex-gathered operators,
+compiled loops) are written here as sparse products, chunked BLAS products and Python loops. It computes in
+float64 whatever the mesh dtype and is not differentiable (use the JAX functions for gradients).
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import scipy.sparse
+
+from ._conversions import _default_block, _host_nearest_neighbors
+from ._descriptors import _signature_set, _unit_mass_norm
+from ._eigsh import _fix_signs, arpack_shift_invert
+from ._fmaps import (
+    _WEIGHT_NAMES,
+    FmapData,
+    _closed_form_solve,
+    _orientation_face_terms,
+    _resolvent_mask,
+    _scaled_weights,
+)
+from ._geometry import (
+    _NEXT,
+    _PREV,
+    cotangents_from_squared_lengths,
+    face_areas_from_squared_lengths,
+    squared_edge_lengths,
+)
+from ._refine import _lowpass_ratio, zoomout_k2
+
+#: the shift of ARPACK's shift-invert mode, as ``eigsh``'s default ``sigma``
+SIGMA = -0.01
+#: vertices per block of the descriptor operators' products (their (rows, k^2) temporaries: 40 MB at k = 35)
+ROWS = 4096
+#: faces per block of the orientation operators' products (their (faces, p, k) temporaries: 17 MB at p = 120, k = 35)
+FACES = 512
+
+
+class Side(NamedTuple):
+    """One mesh's preprocessed quantities (float64 NumPy arrays): vertices (unit area if normalised), lumped mass
+    (n,), eigenpairs, descriptors (n, p), projected descriptors (k, p), descriptor and orientation operators."""
+
+    vertices: np.ndarray
+    mass: np.ndarray
+    evals: np.ndarray
+    evecs: np.ndarray
+    descr: np.ndarray
+    proj: np.ndarray
+    ops: np.ndarray
+    orient: np.ndarray | None
+
+
+def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray) -> tuple[scipy.sparse.csr_matrix, np.ndarray]:
+    """PSD cotangent stiffness (SciPy CSR, ``== jaxspectral.laplacian(mesh)[0]``) and lumped mass (n,) diagonal."""
+    n = vertices.shape[0]
+    l2 = squared_edge_lengths(vertices, faces, np)
+    areas = face_areas_from_squared_lengths(l2, np)
+    half_cot = 0.5 * cotangents_from_squared_lengths(l2, areas, np)  # weight of the edge opposite each corner
+    W = scipy.sparse.csr_matrix((half_cot.ravel(), (faces[:, _NEXT].ravel(), faces[:, _PREV].ravel())), shape=(n, n))
+    W = W + W.T
+    C = scipy.sparse.diags(np.asarray(W.sum(axis=1)).ravel()) - W
+    mass = np.bincount(faces.ravel(), weights=np.repeat(areas / 3.0, 3), minlength=n)
+    return C.tocsr(), mass
+
+
+def descriptor_operators(descr: np.ndarray, evecs: np.ndarray, mass: np.ndarray) -> np.ndarray:
+    """``Phi^T M diag(d) Phi`` per descriptor (p, k, k), as :func:`jaxspectral.descriptor_operators`: one matrix
+    product per block of vertices, ``d[rows]^T (M Phi (x) Phi)[rows]``."""
+    k = evecs.shape[1]
+    mphi = mass[:, None] * evecs
+    out = np.zeros((descr.shape[1], k * k))
+    for s in range(0, descr.shape[0], ROWS):
+        r = slice(s, s + ROWS)
+        out += descr[r].T @ (mphi[r, :, None] * evecs[r, None, :]).reshape(-1, k * k)
+    return out.reshape(-1, k, k)
+
+
+def orientation_operators(vertices: np.ndarray, faces: np.ndarray, descr: np.ndarray, evecs: np.ndarray) -> np.ndarray:
+    """Ren et al.'s orientation operators (p, k, k), as :func:`jaxspectral.orientation_operators`, in the
+    per-face form ``out[p] = Psi^T Y_p`` with ``Y_p[f] = sum_c' Q[f, c', p] Phi[v_fc']`` (blocks of faces)."""
+    Q, Psi = _orientation_face_terms(vertices, faces, descr, evecs, np)  # (m, 3, p), (m, k)
+    (m, k), p = Psi.shape, descr.shape[1]
+    Qt = Q.transpose(0, 2, 1)  # (m, p, 3)
+    acc = np.zeros((k, p * k))
+    for s in range(0, m, FACES):
+        r = slice(s, s + FACES)
+        Y = np.matmul(Qt[r], evecs[faces[r]])  # (faces, p, k): one 3-term sum per face
+        acc += Psi[r].T @ Y.reshape(Y.shape[0], -1)
+    return acc.reshape(k, p, k).transpose(1, 0, 2)
+
+
+def prepare(mesh: Any, landmarks: np.ndarray | None, *, k_spec: int, k: int, k_descr: int, kind: str, n_descr: int,
+            step: int, orient: bool, normalize: bool) -> Side:
+    """One mesh's side of :func:`jaxspectral.match` (arguments as its ``_prepare``)."""
+    V = np.asarray(mesh.vertices, np.float64)
+    F = np.asarray(mesh.topology.faces)
+    if normalize:
+        V = V / np.sqrt(np.sum(face_areas_from_squared_lengths(squared_edge_lengths(V, F, np), np)))
+    C, mass = cotangent_laplacian(V, F)
+    evals, evecs = arpack_shift_invert(C, scipy.sparse.diags(mass).tocsr(), k_spec, SIGMA)
+    evecs = _fix_signs(evecs, np)
+    d = _signature_set(kind, evals[:k_descr], evecs[:, :k_descr], landmarks, n_descr, step, np)
+    d = _unit_mass_norm(d, scipy.sparse.diags(mass), np)
+    Uk = evecs[:, :k]
+    G = orientation_operators(V, F, d, Uk) if orient else None
+    return Side(V, mass, evals, evecs, d, Uk.T @ (mass[:, None] * d), descriptor_operators(d, Uk, mass), G)
+
+
+def p2p(fmap: np.ndarray, evecs1: np.ndarray, evecs2: np.ndarray, weights: np.ndarray | None, nn_dtype: Any
+        ) -> np.ndarray:
+    """``fmap_to_p2p`` of a (k2, k1) map, the embedding coordinates scaled by ``weights[:k2]`` (ZoomOut's)."""
+    k2, k1 = fmap.shape
+    emb1, emb2 = evecs1[:, :k1] @ fmap.T, evecs2[:, :k2]
+    if weights is not None:
+        emb1, emb2 = emb1 * weights[None, :k2], emb2 * weights[None, :k2]
+    if nn_dtype is not None:
+        emb1, emb2 = emb1.astype(nn_dtype), emb2.astype(nn_dtype)
+    return _host_nearest_neighbors(emb1, emb2, _default_block(emb1.shape[0]))
+
+
+def fit(side1: Side, side2: Side, weights: tuple[float, ...], k: int, nn_dtype: Any
+        ) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+    """The closed-form fit of :func:`jaxspectral.match` and its p2p map; scale-free weights as floats."""
+    present = tuple(w > 0 for w in weights)
+    mask = _resolvent_mask(side1.evals[:k], side2.evals[:k], 0.5, np)
+    data = FmapData(side1.proj, side2.proj, mask, side1.ops, side2.ops, side1.orient, side2.orient)
+    w = _scaled_weights(data, np.asarray(weights, np.float64), present, np)
+    ops = tuple((w[name], X, Y) for name, X, Y in (("w_comm", data.ops1, data.ops2),
+                                                   ("w_orient", data.orient1, data.orient2))
+                if name in w and X is not None)
+    C = _closed_form_solve(data.A, data.B, mask, w["w_descr"], w.get("w_lap", 0.0), ops, np)
+    w = {name: float(w[name]) for name in _WEIGHT_NAMES if name in w}
+    return C, p2p(C, side1.evecs, side2.evecs, None, nn_dtype), w
+
+
+def zoomout(C: np.ndarray, side1: Side, side2: Side, k_final: int, oversample: float, lowpass: float, nn_dtype: Any
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """ZoomOut with step 1 from the (k, k) fit to ``(zoomout_k2(k_final), k_final)``, the nearest-neighbour
+    coordinates weighted by :func:`jaxspectral.zoomout_lowpass_weights` (as ``match``'s JAX refinement)."""
+    k = C.shape[1]
+    k2_end = zoomout_k2(k_final, oversample)
+    wts = None if lowpass == 0 else _lowpass_ratio(side2.evals, zoomout_k2(k, oversample), k2_end, lowpass, np)
+    U1, U2, m2 = side1.evecs, side2.evecs, side2.mass
+    for k_new in range(k + 1, k_final + 1):
+        pulled = U1[p2p(C, U1, U2, wts, nn_dtype), :k_new]
+        C = U2[:, : zoomout_k2(k_new, oversample)].T @ (m2[:, None] * pulled)
+    return C, p2p(C, U1, U2, wts, nn_dtype)
+
+
+def icp(C: np.ndarray, side1: Side, side2: Side, oversample: float, nn_dtype: Any, n_iter: int = 10
+        ) -> tuple[np.ndarray, np.ndarray]:
+    """ICP as :func:`jaxspectral.icp_refine` (``n_iter`` iterations, mesh 2 oversampled)."""
+    k2, k1 = C.shape
+    C = np.concatenate([C, np.zeros((max(k2, zoomout_k2(k1, oversample)) - k2, k1))])
+    U1, U2, m2 = side1.evecs, side2.evecs, side2.mass
+    for _ in range(n_iter):
+        u, _, vt = np.linalg.svd(U2[:, : C.shape[0]].T @ (m2[:, None] * U1[p2p(C, U1, U2, None, nn_dtype), :k1]),
+                                 full_matrices=False)
+        C = u @ vt
+    return C, p2p(C, U1, U2, None, nn_dtype)
