@@ -131,7 +131,7 @@ def _match(args) -> int:
           + (f" to {k_final} functions of A" if refine == "zoomout" else ""), flush=True)
     options = {} if args.oversample is None else {"oversample": args.oversample}
     res = js.match(mesh_a, mesh_b, landmarks=landmarks, descriptor=args.descriptor, k=args.k, refine=refine,
-                   k_final=k_final, n_descr=args.n_descr, k_descr=args.k_descr, **options)
+                   k_final=k_final, n_descr=args.n_descr, k_descr=args.k_descr, engine=args.engine, **options)
     labels = {"preprocess": "eigenpairs, descriptors", "spectra": "eigenpairs of A and B", "descriptors": "descriptors",
               "fit": "functional map fit", "refine": f"refinement ({args.refine})"}
     for key, seconds in res.timings.items():  # the stages js.match reports, in its order
@@ -287,6 +287,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     mt.add_argument("--gt", metavar="FILE",
                     help="ground-truth map in the --out format: print the geodesic error x1000 of the maps")
     mt.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    mt.add_argument("--engine", choices=["auto", "jax", "numpy"], default="auto",
+                    help="compiled JAX programs or NumPy/SciPy (no compilation); auto: NumPy on the CPU")
     dm = sub.add_parser("demo", help="run the library's main job on built-in shapes")
     dm.add_argument("--quick", action="store_true", help="smaller shapes")
     args = parser.parse_args(argv)

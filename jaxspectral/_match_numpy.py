@@ -16,11 +16,12 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse
 
 from ._conversions import _default_block, _host_nearest_neighbors
 from ._descriptors import _signature_set, _unit_mass_norm
-from ._eigsh import _fix_signs, arpack_shift_invert
+from ._eigsh import DENSE_MAX_N, _fix_signs, arpack_shift_invert
 from ._fmaps import (
     _WEIGHT_NAMES,
     FmapData,
@@ -99,6 +100,20 @@ def orientation_operators(vertices: np.ndarray, faces: np.ndarray, descr: np.nda
     return acc.reshape(k, p, k).transpose(1, 0, 2)
 
 
+def smallest_eigenpairs(C: scipy.sparse.csr_matrix, mass: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` smallest pairs of ``C phi = lambda diag(mass) phi``, M-orthonormal, signs as ``eigsh``'s: dense
+    ``eigh`` up to ``DENSE_MAX_N`` vertices, ARPACK shift-invert above (``eigsh(method="auto")``'s choice on the
+    CPU)."""
+    if C.shape[0] <= DENSE_MAX_N:
+        s = 1.0 / np.sqrt(mass)
+        S = C.toarray() * s[:, None] * s[None, :]
+        evals, V = scipy.linalg.eigh(0.5 * (S + S.T), subset_by_index=[0, k - 1])
+        evecs = V * s[:, None]
+    else:
+        evals, evecs = arpack_shift_invert(C, scipy.sparse.diags(mass).tocsr(), k, SIGMA)
+    return evals, _fix_signs(evecs, np)
+
+
 def prepare(mesh: Any, landmarks: np.ndarray | None, *, k_spec: int, k: int, k_descr: int, kind: str, n_descr: int,
             step: int, orient: bool, normalize: bool) -> Side:
     """One mesh's side of :func:`jaxspectral.match` (arguments as its ``_prepare``)."""
@@ -107,8 +122,7 @@ def prepare(mesh: Any, landmarks: np.ndarray | None, *, k_spec: int, k: int, k_d
     if normalize:
         V = V / np.sqrt(np.sum(face_areas_from_squared_lengths(squared_edge_lengths(V, F, np), np)))
     C, mass = cotangent_laplacian(V, F)
-    evals, evecs = arpack_shift_invert(C, scipy.sparse.diags(mass).tocsr(), k_spec, SIGMA)
-    evecs = _fix_signs(evecs, np)
+    evals, evecs = smallest_eigenpairs(C, mass, k_spec)
     d = _signature_set(kind, evals[:k_descr], evecs[:, :k_descr], landmarks, n_descr, step, np)
     d = _unit_mass_norm(d, scipy.sparse.diags(mass), np)
     Uk = evecs[:, :k]

@@ -118,8 +118,9 @@ def test_match_float32(pair_files, capsys):
 
     d, gt, _ = pair_files
     out = d / "p2p32.txt"
+    # engine jax: the NumPy engine computes in float64 whatever the dtype; this checks the float32 JAX programs
     assert main(["match", str(d / "a.off"), str(d / "b.obj"), "--landmarks", str(d / "lm.txt"), "--dtype", "float32",
-                 "--refine", "icp", "--gt", str(d / "gt.txt"), "--out", str(out), *SMALL]) == 0
+                 "--refine", "icp", "--gt", str(d / "gt.txt"), "--out", str(out), "--engine", "jax", *SMALL]) == 0
     text = capsys.readouterr().out
     assert "5 landmark pairs, float32" in text
     assert main(["match", str(d / "a.off"), str(d / "b.obj"), "--landmarks", str(d / "lm.txt"), "--refine", "icp",

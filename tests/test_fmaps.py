@@ -591,8 +591,8 @@ def test_match_engines_agree(kw):
         np.testing.assert_allclose(x, y, atol=1e-8 * float(jnp.max(jnp.abs(y))))
     np.testing.assert_allclose(a.evals1, b.evals1, rtol=1e-9, atol=1e-12)
     assert a.weights.keys() == b.weights.keys()
-    # the resolvent mask takes |lambda|^0.5: the zero eigenvalue's round-off (~1e-15, differing between ARPACK and
-    # the dense solver the JAX engine picks on small meshes) enters w_lap's normaliser at ~3e-8
+    # the resolvent mask takes |lambda|^0.5: the zero eigenvalue's round-off (~1e-15, different in SciPy's and XLA's
+    # eigh) enters w_lap's normaliser at ~3e-8
     np.testing.assert_allclose(list(a.weights.values()), list(b.weights.values()), rtol=1e-6)
     assert set(a.timings) == set(b.timings) == {"preprocess", "fit", "refine", "total"}
 
