@@ -25,8 +25,8 @@ __all__ = [
 
 # NumPy index constants: they index JAX and NumPy arrays alike (the ``xp`` argument of the functions below selects
 # the array library: ``jax.numpy`` by default, ``numpy`` for the host engine of :func:`jaxspectral.match`)
-_NEXT = np.array([1, 2, 0])
-_PREV = np.array([2, 0, 1])
+_NEXT = np.array([1, 2, 0], np.int32)
+_PREV = np.array([2, 0, 1], np.int32)
 
 
 def _tiny(dtype) -> float:
