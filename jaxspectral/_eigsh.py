@@ -135,6 +135,13 @@ def _csr(pattern: SparsityPattern, diag: np.ndarray, off: np.ndarray) -> scipy.s
     return scipy.sparse.csr_matrix((np.concatenate([diag, off, off]), (rows, cols)), shape=(n, n))
 
 
+#: ARPACK's convergence tolerance (relative residual of the shift-inverted Ritz pairs): 0, machine precision. 1e-10
+#: would be 25% faster on the cat (128 pairs: 0.60 against 0.80 s, eigenvectors equal to 7e-13) but stops before
+#: every copy of a repeated eigenvalue is found: on the icosphere (multiplicities 2l + 1) it returned a wrong
+#: 36-pair spectrum (an eigenvalue 38% off: ``tests/test_descriptors.py::test_sphere_shape_dna_and_weyl``).
+ARPACK_TOL = 0.0
+
+
 def _scipy_eigsh(cp, mp, k, sigma, cd, co, md, mo):
     Cs = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
     Ms = _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
@@ -147,13 +154,15 @@ def arpack_shift_invert(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` eigenpairs of ``C phi = lambda M phi`` nearest ``sigma < 0`` (the smallest), ascending, by ARPACK
     in shift-invert mode with a sparse Cholesky factor of ``C - sigma M``; float64 NumPy arrays (k,), (n, k).
-    The host solve behind ``eigsh(method="shift_invert")``, deterministic (fixed start vector)."""
+    The host solve behind ``eigsh(method="shift_invert")``, deterministic (fixed start vector), to ARPACK's
+    relative tolerance ``ARPACK_TOL``."""
     n = C.shape[0]
     v0 = np.ones(n) + np.linspace(0.0, 1.0, n)  # deterministic start vector
     # sigma < 0 (checked by eigsh): C - sigma M is positive definite, and a Cholesky factor (CHOLMOD when installed)
     # beats SciPy's LU (SuperLU with COLAMD), whose single-vector solves are ~2-3x slower on mesh Laplacians
     opinv = factorize_spd(C - sigma * M).as_linear_operator()
-    w, U = scipy.sparse.linalg.eigsh(C.tocsc(), k=k, M=M.tocsc(), sigma=sigma, which="LM", v0=v0, OPinv=opinv)
+    w, U = scipy.sparse.linalg.eigsh(C.tocsc(), k=k, M=M.tocsc(), sigma=sigma, which="LM", v0=v0, OPinv=opinv,
+                                     tol=ARPACK_TOL)
     order = np.argsort(w)
     return w[order], U[:, order]
 

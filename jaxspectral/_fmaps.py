@@ -113,11 +113,11 @@ def _orientation_face_terms(vertices: Array, faces: Array, descr: Array, evecs: 
     :func:`orientation_operators`; ``xp``: ``jax.numpy`` or ``numpy`` (NumPy engine of :func:`jaxspectral.match`)."""
     basis, area = _gradient_basis(vertices, faces, xp)  # (m, 3 corners, 3 dims), (m,)
     nrm = face_normals(vertices, faces, xp)  # (m, 3)
-    # batched products rather than einsums: the same contraction in XLA, and BLAS-backed in NumPy
-    gd = xp.matmul(basis.transpose(0, 2, 1), descr[faces])  # grad d, (m, 3, p): sum_c basis[m, c, d] d[v_mc, p]
-    rot = xp.cross(nrm[:, :, None], gd, axisa=1, axisb=1, axisc=1)  # n x grad d, (m, 3, p)
-    Q = xp.matmul(basis, rot) * (area / 3.0)[:, None, None]  # (m, 3 corners c', p): <n x grad d, g_c'>
-    return Q, xp.sum(evecs[faces], axis=1)
+    # <n x grad d, g_c'> = <grad d, g_c' x n> with grad d = sum_c d[v_c] g_c: Q[f] = K[f] d[faces[f]] with the (3, 3)
+    # K[f, c', c] = (area / 3) <g_c' x n, g_c>, one small product per face instead of cross products of (m, 3, p)
+    gxn = xp.cross(basis, nrm[:, None, :])  # (m, 3 corners c', 3 dims)
+    K = xp.matmul(gxn, basis.transpose(0, 2, 1)) * (area / 3.0)[:, None, None]  # (m, c', c)
+    return xp.matmul(K, descr[faces]), xp.sum(evecs[faces], axis=1)
 
 
 def _vertex_face_slots(faces: np.ndarray, n: int):
