@@ -39,11 +39,12 @@ def nearest_neighbors(
 
     Brute force on ``||p||^2 - 2 q.p`` scores, queries in blocks of ``block`` rows (memory O(block * n1); the
     default block holds about 4M scores). ``method="jax"``: ``lax.map`` over blocks, on any device.
-    ``"host"``: the same blocks with NumPy's BLAS through a host callback (works under ``jit``), 1.5x faster on
-    a 2-core CPU (cat 7207 x lion 5000 points in 60 dimensions: 0.072 s against 0.11 s, same indices).
+    ``"host"``: the same blocks with NumPy's BLAS through a host callback (works under ``jit``; scores as one
+    product of ``[q, 1]`` with ``[-2 p, ||p||^2]``), 1.7x faster on a 2-core CPU (cat 7207 x lion 5000 points in 60
+    dimensions: 0.072 s against 0.126 s, same indices).
     ``"auto"``: host on the CPU backend, JAX elsewhere. Ties resolve to the lowest index in both.
-    ``score_dtype`` (default: the inputs' dtype) is the precision of the scores: ``float32`` halves the time of
-    float64 inputs (cat x lion, 60 dimensions: 0.042 s against 0.094 s) and only reorders neighbours whose
+    ``score_dtype`` (default: the inputs' dtype) is the precision of the scores: ``float32`` nearly halves the time
+    of float64 inputs (cat x lion, 60 dimensions, host: 0.040 s against 0.072 s) and only reorders neighbours whose
     distances agree to ~1e-7 relative (ZoomOut on cat -> lion: error x1000 19.79 / 21.14 at k = 50 / 100 with
     float32 scores against 19.79 / 21.13 exact).
     """

@@ -185,12 +185,14 @@ def match(
         Precision of the nearest-neighbour scores of the p2p conversions (:func:`jaxspectral.nearest_neighbors`):
         float32 by default (half the time; cat -> lion errors unchanged to 0.01), ``None`` for the working dtype.
     engine : {"auto", "jax", "numpy"}
-        ``"jax"``: compiled JAX programs (any device; a first call per pair of mesh sizes compiles them, ~4 s on
-        the cat -> lion pair on 2 CPU cores). ``"numpy"``: the same pipeline and numerical kernels run by NumPy /
-        SciPy on the host (:mod:`jaxspectral._match_numpy`): nothing compiled, so a first call costs what a later one
-        does; float64 inside, results cast to the mesh dtype; the same maps to round-off (tests). ``"auto"``
-        (default): ``"numpy"`` on the CPU backend with the closed-form solver, else ``"jax"``. ``match`` is not
-        differentiable in either engine (p2p maps are discrete): use the functions it is built from for gradients.
+        ``"jax"``: compiled JAX programs (any device; the first call for new mesh connectivities compiles them:
+        ~3.4 s of a 5.9 s first call on cat -> lion on 2 CPU cores, 2.4 s later). ``"numpy"``: the same pipeline and
+        numerical kernels run by NumPy / SciPy on the host (:mod:`jaxspectral._match_numpy`): nothing compiled, a
+        first call costs what a later one does (cat -> lion 2.65 s, pyFM 6.8 s; ``benchmarks/RESULTS.md``); float64
+        inside, results cast to the mesh dtype; the same maps as the JAX engine (identical p2p on cat -> lion; over
+        long ZoomOut runs float32 near-ties can differ: 99.5% equal at ``k_final=100``). ``"auto"`` (default):
+        ``"numpy"`` on the CPU backend with the closed-form solver, else ``"jax"``. ``match`` is not differentiable
+        in either engine (p2p maps are discrete): use the functions it is built from for gradients.
 
     Returns
     -------
