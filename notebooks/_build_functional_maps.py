@@ -100,7 +100,11 @@ every 5th kept, unit M-norm), fits a (k, k) map minimising
 (`A`, `B`: projected descriptors; `X_q`, `Y_q`: multiplication by descriptor `q` in the reduced bases; by
 default `js.match` adds an orientation-preserving term that keeps left/right flips out) with scale-free weights,
 then refines it with ZoomOut from k to `k_final` mesh-1 functions (mesh 2 oversampled). `fmap_fit` / `p2p_fit`
-are the fitted map before refinement, `fmap_12` / `p2p_21` after."""),
+are the fitted map before refinement, `fmap_12` / `p2p_21` after.
+
+On the CPU `js.match` runs these steps with NumPy / SciPy (`engine="auto"` picks `"numpy"`: nothing is compiled,
+so the first call is as fast as the next); `engine="jax"` runs them as compiled JAX programs (the choice on GPUs),
+with the same maps."""),
     new_code_cell('''res = js.match(mesh1, mesh2, landmarks=landmarks, k=K, k_final=K_FINAL, k_descr=K_DESCR,
                n_descr=N_DESCR, oversample=OVERSAMPLE)
 print("stage times:", ", ".join(f"{key} {val:.2f} s" for key, val in res.timings.items()))
