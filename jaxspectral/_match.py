@@ -188,9 +188,11 @@ def match(
         ``"jax"``: compiled JAX programs (any device; the first call for new mesh connectivities compiles them:
         ~3.4 s of a 5.9 s first call on cat -> lion on 2 CPU cores, 2.4 s later). ``"numpy"``: the same pipeline and
         numerical kernels run by NumPy / SciPy on the host (:mod:`jaxspectral._match_numpy`): nothing compiled, a
-        first call costs what a later one does (cat -> lion 2.65 s, pyFM 6.8 s; ``benchmarks/RESULTS.md``); float64
-        inside, results cast to the mesh dtype; the same maps as the JAX engine (identical p2p on cat -> lion; over
-        long ZoomOut runs float32 near-ties can differ: 99.5% equal at ``k_final=100``). ``"auto"`` (default):
+        first call costs what a later one does (cat -> lion 2.65 s, pyFM 6.8 s; ``benchmarks/RESULTS.md``); the same
+        maps as the JAX engine (identical p2p on cat -> lion; over long ZoomOut runs float32 near-ties can differ:
+        99.5% equal at ``k_final=100``). It computes in float64 whatever the mesh dtype and casts the results to
+        it: float32 meshes get float64-accurate maps, which differ from the JAX engine's float32 ones (p2p 95-97%
+        equal on a small pair). ``"auto"`` (default):
         ``"numpy"`` on the CPU backend with the closed-form solver, else ``"jax"``. ``match`` is not differentiable
         in either engine (p2p maps are discrete): use the functions it is built from for gradients.
 
@@ -212,6 +214,13 @@ def match(
     if not oversample >= 1.0:
         raise ValueError(f"oversample must be >= 1 (mesh 2's basis size relative to mesh 1's); got {oversample}")
     lm = _check_landmarks(landmarks, mesh1.n_vertices, mesh2.n_vertices)
+    if refine == "zoomout" and k_final < k:
+        raise ValueError(f"k_final = {k_final} is smaller than the fitted map's size k = {k}: ZoomOut only grows maps")
+    for mesh, name in ((mesh1, "mesh1"), (mesh2, "mesh2")):
+        unref = np.flatnonzero(~mesh.topology.referenced)
+        if unref.size:
+            raise ValueError(f"{name} has {unref.size} unreferenced vertex(es), e.g. vertex {unref[0]}: zero mass, no "
+                             "spectrum; call mesh.remove_unreferenced() first (and renumber landmarks)")
     k_spec = max(zoomout_k2(k_final if refine == "zoomout" else k, oversample), k_descr, k)
     for mesh, name in ((mesh1, "mesh1"), (mesh2, "mesh2")):
         if k_spec >= mesh.n_vertices:
@@ -293,10 +302,8 @@ def _match_numpy(mesh1, mesh2, lm, weights, refine, k_final, oversample, lowpass
     else:
         Cr, p2p = C, p2p_fit
     timings["refine"] = time.perf_counter() - t0 - sum(timings.values())
-    dtype = mesh1.vertices.dtype
-
-    def out(x):
-        return jnp.asarray(x, jnp.int32 if x.dtype.kind == "i" else dtype)
-
-    arrays = (Cr, p2p, C, p2p_fit, side1.evals, side1.evecs, side2.evals, side2.evecs, side1.descr, side2.descr)
-    return _result(*map(out, arrays), w, timings, t0=t0, verbose=verbose)
+    d1, d2 = mesh1.vertices.dtype, mesh2.vertices.dtype  # the dtypes the JAX engine's outputs have
+    dmap = jnp.result_type(d1, d2)
+    arrays = ((Cr, dmap), (p2p, jnp.int32), (C, dmap), (p2p_fit, jnp.int32), (side1.evals, d1), (side1.evecs, d1),
+              (side2.evals, d2), (side2.evecs, d2), (side1.descr, d1), (side2.descr, d2))
+    return _result(*(jnp.asarray(x, dt) for x, dt in arrays), w, timings, t0=t0, verbose=verbose)

@@ -41,10 +41,11 @@ from ._refine import _lowpass_ratio, zoomout_k2
 
 #: the shift of ARPACK's shift-invert mode, as ``eigsh``'s default ``sigma``
 SIGMA = -0.01
-#: vertices per block of the descriptor operators' products (their (rows, k^2) temporaries: 40 MB at k = 35)
-ROWS = 4096
-#: faces per block of the orientation operators' products (their (faces, p, k) temporaries: 17 MB at p = 120, k = 35)
-FACES = 512
+#: entries of the descriptor operators' (rows, k^2) temporaries per block of vertices (40 MB in float64)
+BLOCK_ENTRIES = 5_000_000
+#: entries of the orientation operators' (faces, p, k) temporaries per block of faces (16 MB; ~480 faces at
+#: p = 120, k = 35, where 512 measured 0.13 s against 0.18 s for 1024 on the cat)
+FACE_BLOCK_ENTRIES = 2_000_000
 
 
 class Side(NamedTuple):
@@ -80,8 +81,9 @@ def descriptor_operators(descr: np.ndarray, evecs: np.ndarray, mass: np.ndarray)
     k = evecs.shape[1]
     mphi = mass[:, None] * evecs
     out = np.zeros((descr.shape[1], k * k))
-    for s in range(0, descr.shape[0], ROWS):
-        r = slice(s, s + ROWS)
+    rows = max(64, BLOCK_ENTRIES // (k * k))
+    for s in range(0, descr.shape[0], rows):
+        r = slice(s, s + rows)
         out += descr[r].T @ (mphi[r, :, None] * evecs[r, None, :]).reshape(-1, k * k)
     return out.reshape(-1, k, k)
 
@@ -93,8 +95,9 @@ def orientation_operators(vertices: np.ndarray, faces: np.ndarray, descr: np.nda
     (m, k), p = Psi.shape, descr.shape[1]
     Qt = Q.transpose(0, 2, 1)  # (m, p, 3)
     acc = np.zeros((k, p * k))
-    for s in range(0, m, FACES):
-        r = slice(s, s + FACES)
+    rows = max(16, FACE_BLOCK_ENTRIES // (p * k))
+    for s in range(0, m, rows):
+        r = slice(s, s + rows)
         Y = np.matmul(Qt[r], evecs[faces[r]])  # (faces, p, k): one 3-term sum per face
         acc += Psi[r].T @ Y.reshape(Y.shape[0], -1)
     return acc.reshape(k, p, k).transpose(1, 0, 2)
@@ -168,6 +171,8 @@ def zoomout(C: np.ndarray, side1: Side, side2: Side, k_final: int, oversample: f
     for k_new in range(k + 1, k_final + 1):
         pulled = U1[p2p(C, U1, U2, wts, nn_dtype), :k_new]
         C = U2[:, : zoomout_k2(k_new, oversample)].T @ (m2[:, None] * pulled)
+    # k_final == k (no step): the fitted map padded with zero rows, as the JAX zoomout returns it
+    C = np.pad(C, ((0, k2_end - C.shape[0]), (0, 0)))
     return C, p2p(C, U1, U2, wts, nn_dtype)
 
 

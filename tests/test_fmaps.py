@@ -600,9 +600,19 @@ def test_match_engines_agree(kw):
 def test_match_engine_choice():
     m1, m2, _ = _pair()
     m1f = js.Mesh(np.asarray(m1.vertices), m1.faces, dtype=np.float32)
-    m2f = js.Mesh(np.asarray(m2.vertices), m2.faces, dtype=np.float32)
-    res = js.match(m1f, m2f, k=10, k_final=14, k_descr=30, n_descr=20, engine="numpy")
-    assert res.fmap_12.dtype == res.evecs1.dtype == jnp.float32 and res.p2p_21.dtype == jnp.int32
+    small = dict(k=10, k_final=14, k_descr=30, n_descr=20)
+    for engine in ("numpy", "jax"):  # output dtypes as the JAX engine's: per mesh, maps in the promoted dtype
+        res = js.match(m1f, m2, engine=engine, **small)
+        assert res.fmap_12.dtype == res.fmap_fit.dtype == jnp.float64 and res.p2p_21.dtype == jnp.int32
+        assert res.evecs1.dtype == res.descr1.dtype == jnp.float32 and res.evecs2.dtype == jnp.float64
+        # k_final == k: no ZoomOut step, the fitted map padded to ZoomOut's oversampled shape in both engines
+        assert js.match(m1, m2, engine=engine, **(small | dict(k_final=10))).fmap_12.shape == (12, 10)
+        with pytest.raises(ValueError, match="k_final = 8 is smaller than the fitted map's size k = 10"):
+            js.match(m1, m2, engine=engine, **(small | dict(k_final=8)))
+    with pytest.warns(js.MeshWarning, match="unreferenced"):
+        holed = js.Mesh(np.vstack([np.asarray(m1.vertices), [[5.0, 5.0, 5.0]]]), m1.faces)
+    with pytest.raises(ValueError, match="mesh1 has 1 unreferenced vertex"):
+        js.match(holed, m2, **small)
     with pytest.raises(ValueError, match="unknown engine 'torch'"):
         js.match(m1, m2, engine="torch")
     with pytest.raises(ValueError, match="closed form only"):
