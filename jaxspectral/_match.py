@@ -186,9 +186,9 @@ def match(
         float32 by default (half the time; cat -> lion errors unchanged to 0.01), ``None`` for the working dtype.
     engine : {"auto", "jax", "numpy"}
         ``"jax"``: compiled JAX programs (any device; the first call for new mesh connectivities compiles them:
-        ~3.4 s of a 5.9 s first call on cat -> lion on 2 CPU cores, 2.4 s later). ``"numpy"``: the same pipeline and
+        ~3.3 s of a 5.8 s first call on cat -> lion on 2 CPU cores, 2.4 s later). ``"numpy"``: the same pipeline and
         numerical kernels run by NumPy / SciPy on the host (:mod:`jaxspectral._match_numpy`): nothing compiled, a
-        first call costs what a later one does (cat -> lion 2.65 s, pyFM 6.8 s; ``benchmarks/RESULTS.md``); the same
+        first call costs what a later one does (cat -> lion 2.5 s, pyFM 6.6 s; ``benchmarks/RESULTS.md``); the same
         maps as the JAX engine (identical p2p on cat -> lion; over long ZoomOut runs float32 near-ties can differ:
         99.5% equal at ``k_final=100``). It computes in float64 whatever the mesh dtype and casts the results to
         it: float32 meshes get float64-accurate maps, which differ from the JAX engine's float32 ones (p2p 95-97%

@@ -1,9 +1,9 @@
 """NumPy / SciPy engine of :func:`jaxspectral.match`: the same pipeline with nothing traced or compiled.
 
-A first call of ``match``'s JAX programs spends ~3.4 s of 5.9 s tracing and compiling (cat -> lion on 2 CPU
+A first call of ``match``'s JAX programs spends ~3.3 s of 5.8 s tracing and compiling (cat -> lion on 2 CPU
 cores, ``benchmarks/RESULTS.md``), and every new mesh compiles its own programs (the topology is static), while
 the arithmetic itself takes ~2.5 s. On the CPU this engine runs the same arithmetic with NumPy, SciPy's sparse
-matrices and ARPACK, at the steady-state speed from the first call (2.65 s). The numerical kernels are the JAX
+matrices and ARPACK, at the steady-state speed from the first call (2.5 s). The numerical kernels are the JAX
 functions' own (their ``xp`` argument: Laplacian geometry, WKS / HKS, normalisation, the orientation term's
 per-face quantities, Laplacian mask, scale-free weights, closed-form solve, low-pass weights, ARPACK, the
 nearest-neighbour search); only the pieces that are JAX-specific there (scatters, vertex-gathered operators,
