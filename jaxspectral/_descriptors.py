@@ -184,7 +184,7 @@ def sihks(
     """
     tau = jnp.log2(0.1 / jnp.max(evals)) + step * jnp.arange(n_tau, dtype=evals.dtype)
     t = 2.0**tau
-    coefs = jnp.exp(-t[:, None] * evals[None, :])  # (T, k)
+    coefs = _hks_coefs(evals, t)  # (T, k)
     sq = evecs**2
     h = sq @ coefs.T  # (n, T)
     dh = -(sq * evals[None, :]) @ coefs.T * (t * jnp.log(2.0))[None, :]  # d h / d tau

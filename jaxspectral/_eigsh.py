@@ -109,14 +109,20 @@ def _fix_signs(evecs: Array, xp: ModuleType = jnp) -> Array:
 # -- dense --------------------------------------------------------------------------------------------------------
 
 
+def _dense_diagonal_mass(Cd: Array, mass_diag: Array, xp: ModuleType = jnp) -> tuple[Array, Array]:
+    """All pairs of ``Cd phi = lambda diag(mass_diag) phi`` (dense ``Cd``), ascending, M-orthonormal, through the
+    symmetric ``D^-1/2 Cd D^-1/2``; ``xp``: ``jax.numpy`` or ``numpy``."""
+    s = 1.0 / xp.sqrt(mass_diag)
+    S = Cd * s[:, None] * s[None, :]
+    w, U = xp.linalg.eigh(0.5 * (S + S.T))
+    return w, U * s[:, None]
+
+
 def _dense_full(C: SymmetricSparse, M: SymmetricSparse) -> tuple[Array, Array]:
     """All eigenpairs, ascending, M-orthonormal (dense O(n^3); small meshes only)."""
     Cd = C.todense()
     if M.is_diagonal:
-        s = 1.0 / jnp.sqrt(M.diag)
-        S = Cd * s[:, None] * s[None, :]
-        w, U = jnp.linalg.eigh(0.5 * (S + S.T))
-        return w, U * s[:, None]
+        return _dense_diagonal_mass(Cd, M.diag)
     L = jnp.linalg.cholesky(M.todense())
     tmp = jax.scipy.linalg.solve_triangular(L, Cd, lower=True)
     S = jax.scipy.linalg.solve_triangular(L, tmp.T, lower=True)

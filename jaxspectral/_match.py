@@ -192,9 +192,9 @@ def match(
         maps as the JAX engine (identical p2p on cat -> lion; over long ZoomOut runs float32 near-ties can differ:
         99.5% equal at ``k_final=100``). It computes in float64 whatever the mesh dtype and casts the results to
         it: float32 meshes get float64-accurate maps, which differ from the JAX engine's float32 ones (p2p 95-97%
-        equal on a small pair). ``"auto"`` (default):
-        ``"numpy"`` on the CPU backend with the closed-form solver, else ``"jax"``. ``match`` is not differentiable
-        in either engine (p2p maps are discrete): use the functions it is built from for gradients.
+        equal on a small pair). ``"auto"`` (default): ``"numpy"`` on the CPU backend with the closed-form solver,
+        else ``"jax"``. ``match`` is not differentiable in either engine (p2p maps are discrete): use the functions
+        it is built from for gradients.
 
     Returns
     -------
@@ -240,12 +240,11 @@ def match(
     if engine == "numpy" and solver != "closed_form":
         raise ValueError(f"engine='numpy' solves the energy in closed form only; use engine='jax' for "
                          f"solver={solver!r}")
-    if engine == "numpy":
-        return _match_numpy(mesh1, mesh2, lm, weights, refine, k_final, oversample, lowpass, nn_dtype, verbose, t0,
-                            k_spec=k_spec, k=k, k_descr=k_descr, kind=descriptor, n_descr=n_descr,
-                            step=subsample_step, orient=bool(weights[3]), normalize=area_normalize)
     static = {"k_spec": k_spec, "k": k, "k_descr": k_descr, "kind": descriptor, "n_descr": n_descr,
               "step": subsample_step, "orient": bool(weights[3]), "normalize": area_normalize}
+    if engine == "numpy":
+        return _match_numpy(mesh1, mesh2, lm, weights, refine, k_final, oversample, lowpass, nn_dtype, verbose, t0,
+                            **static)
     prepare, fit_stage, refine_stage = _programs(jax.default_backend())
     lms = [None if lm is None else jnp.asarray(lm[:, i]) for i in range(2)]
     present = tuple(w > 0 for w in weights)

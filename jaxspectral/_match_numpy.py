@@ -16,12 +16,11 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import numpy as np
-import scipy.linalg
 import scipy.sparse
 
 from ._conversions import _default_block, _host_nearest_neighbors
 from ._descriptors import _signature_set, _unit_mass_norm
-from ._eigsh import DENSE_MAX_N, _fix_signs, arpack_shift_invert
+from ._eigsh import DENSE_MAX_N, _dense_diagonal_mass, _fix_signs, arpack_shift_invert
 from ._fmaps import (
     _WEIGHT_NAMES,
     FmapData,
@@ -49,10 +48,9 @@ FACE_BLOCK_ENTRIES = 2_000_000
 
 
 class Side(NamedTuple):
-    """One mesh's preprocessed quantities (float64 NumPy arrays): vertices (unit area if normalised), lumped mass
-    (n,), eigenpairs, descriptors (n, p), projected descriptors (k, p), descriptor and orientation operators."""
+    """One mesh's preprocessed quantities (float64 NumPy arrays): lumped mass (n,) (unit total if normalised),
+    eigenpairs, descriptors (n, p), projected descriptors (k, p), descriptor and orientation operators."""
 
-    vertices: np.ndarray
     mass: np.ndarray
     evals: np.ndarray
     evecs: np.ndarray
@@ -108,10 +106,8 @@ def smallest_eigenpairs(C: scipy.sparse.csr_matrix, mass: np.ndarray, k: int) ->
     ``eigh`` up to ``DENSE_MAX_N`` vertices, ARPACK shift-invert above (``eigsh(method="auto")``'s choice on the
     CPU)."""
     if C.shape[0] <= DENSE_MAX_N:
-        s = 1.0 / np.sqrt(mass)
-        S = C.toarray() * s[:, None] * s[None, :]
-        evals, V = scipy.linalg.eigh(0.5 * (S + S.T), subset_by_index=[0, k - 1])
-        evecs = V * s[:, None]
+        evals, evecs = _dense_diagonal_mass(C.toarray(), mass, np)
+        evals, evecs = evals[:k], evecs[:, :k]
     else:
         evals, evecs = arpack_shift_invert(C, scipy.sparse.diags(mass).tocsr(), k, SIGMA)
     return evals, _fix_signs(evecs, np)
@@ -122,15 +118,16 @@ def prepare(mesh: Any, landmarks: np.ndarray | None, *, k_spec: int, k: int, k_d
     """One mesh's side of :func:`jaxspectral.match` (arguments as its ``_prepare``)."""
     V = np.asarray(mesh.vertices, np.float64)
     F = np.asarray(mesh.topology.faces)
-    if normalize:
-        V = V / np.sqrt(np.sum(face_areas_from_squared_lengths(squared_edge_lengths(V, F, np), np)))
     C, mass = cotangent_laplacian(V, F)
+    if normalize:  # unit area: the cotangent stiffness is scale-free, the mass scales with the area
+        area = np.sum(mass)
+        V, mass = V / np.sqrt(area), mass / area
     evals, evecs = smallest_eigenpairs(C, mass, k_spec)
     d = _signature_set(kind, evals[:k_descr], evecs[:, :k_descr], landmarks, n_descr, step, np)
     d = _unit_mass_norm(d, scipy.sparse.diags(mass), np)
     Uk = evecs[:, :k]
     G = orientation_operators(V, F, d, Uk) if orient else None
-    return Side(V, mass, evals, evecs, d, Uk.T @ (mass[:, None] * d), descriptor_operators(d, Uk, mass), G)
+    return Side(mass, evals, evecs, d, Uk.T @ (mass[:, None] * d), descriptor_operators(d, Uk, mass), G)
 
 
 def p2p(fmap: np.ndarray, evecs1: np.ndarray, evecs2: np.ndarray, weights: np.ndarray | None, nn_dtype: Any
