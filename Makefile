@@ -2,7 +2,8 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-PYTEST_ARGS ?=
+# two test processes (pytest-xdist, in the test extras): the suite takes ~7 min on 2 cores
+PYTEST_ARGS ?= -n 2
 
 .PHONY: demo test lint bench venv clean
 
