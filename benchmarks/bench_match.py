@@ -4,6 +4,7 @@ Usage::
 
     python benchmarks/bench_match.py            # cat-00 -> lion-00 (../shared/data/pyfm), pyFM's reference setting
     python benchmarks/bench_match.py --no-pyfm  # ours only
+    python benchmarks/bench_match.py --alternate 5  # first calls only: 5 x (ours, pyFM) in fresh processes
 
 The setting of ``../shared/README.md``: WKS with 100 energies from 128 eigenpairs, the first 5 landmarks,
 every 5th descriptor column, a 35 x 35 map with weights (descr 1, lap 1e-2, dcomm 1e-1), then ICP, ZoomOut
@@ -22,11 +23,19 @@ call (steady state), per stage, with the default engine (on the CPU: NumPy / Sci
 ``engine="jax"`` (trace + compile + run, then steady state); pyFM per stage (``TriMesh`` + ``preprocess``, ``fit``,
 ``icp_refine``, ``zoomout_refine``). The ratio asked for is ours first call (spectra, descriptors, fit,
 ZoomOut to 50) over pyFM's preprocess + fit + ZoomOut to 50. Results: ``benchmarks/results/match.json``.
+
+``--alternate N`` measures only that ratio, robustly on a shared machine: N rounds, each running ours (default
+engine, first call of ``match``) and pyFM's pipeline in fresh processes one after the other (the order swapped
+every round), so that other load hits both alike; it reports every round's ratio and their median
+(``benchmarks/results/match_alternate.json``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import statistics
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -119,11 +128,46 @@ def load_cat_lion(script: str) -> tuple[Path, np.ndarray, np.ndarray, js.Mesh, j
     return root, lm, gt, js.load_mesh(root / "cat-00.off"), js.load_mesh(root / "lion-00.off")
 
 
+def _one(who: str) -> None:
+    """One fresh-process measurement for ``--alternate``: prints the pipeline's seconds as JSON."""
+    root, lm, _, cat, lion = load_cat_lion("bench_match")
+    if who == "ours":
+        seconds = js.match(cat, lion, landmarks=lm).timings["total"]
+    else:
+        seconds = _pyfm(root / "cat-00.off", root / "lion-00.off", lm)[0]["pipeline"]
+    print(json.dumps({who: seconds}))
+
+
+def _alternate(rounds: int, results_dir: str | None) -> dict:
+    rows = []
+    for i in range(rounds):
+        row = {}
+        for who in (("ours", "pyfm") if i % 2 == 0 else ("pyfm", "ours")):
+            out = subprocess.run([sys.executable, __file__, "--one", who], capture_output=True, text=True, check=True)
+            row.update(json.loads(out.stdout.strip().splitlines()[-1]))
+        row["ratio"] = row["ours"] / row["pyfm"]
+        rows.append(row)
+        print(f"  round {i + 1}: ours first call {row['ours']:.2f} s, pyFM {row['pyfm']:.2f} s, "
+              f"ratio {row['ratio']:.2f}")
+    median = statistics.median(r["ratio"] for r in rows)
+    print(f"  median ratio over {rounds} rounds: {median:.2f}")
+    path = write_results("match_alternate", {"rounds": rows, "median_ratio": median}, results_dir)
+    print(f"\nwrote {path}")
+    return {"rounds": rows, "median_ratio": median}
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-pyfm", action="store_true")
+    ap.add_argument("--alternate", type=int, metavar="N", help="only the first-call ratio, N fresh-process rounds")
+    ap.add_argument("--one", choices=["ours", "pyfm"], help=argparse.SUPPRESS)
     ap.add_argument("--results-dir", default=None)
     args = ap.parse_args(argv)
+    if args.one:
+        _one(args.one)
+        return {}
+    if args.alternate:
+        return _alternate(args.alternate, args.results_dir)
     root, lm, gt, cat, lion = load_cat_lion("bench_match")
 
     t_ours, p_ours = _ours(cat, lion, lm)
