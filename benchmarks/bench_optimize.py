@@ -5,6 +5,8 @@ Usage::
 
     python benchmarks/bench_optimize.py            # 1k and 4k (baseline too), 16k ours only; 100 steps
     python benchmarks/bench_optimize.py --quick    # 1k only, 10 steps (built-in shapes without ../shared)
+    python benchmarks/bench_optimize.py --health   # mesh health: plain Adam, Adam + stronger regularisers and
+                                                   # large steps, shift-invert, 1k / 4k / 16k (--quick: 1k, 10 steps)
 
 float64. The baseline is the way of Cosmo et al.: the Laplacian as a dense matrix, full ``jnp.linalg.eigh`` of
 ``M^{-1/2} C M^{-1/2}`` differentiated by autodiff, with the same objective, regularisers, Adam and steps
@@ -13,7 +15,11 @@ of source and target (same connectivity); their targets are the subdivided targe
 time per step (median of the steps after the first; compile apart), the final mean relative error of the first
 20 non-zero eigenvalues (re-solved with shift-invert at the end), flipped / degenerate faces, warm vs cold LOBPCG
 (iterations, time per step), and meshes per second of ``batch_spectrum`` (vmap) vs a Python loop.
-Results: ``benchmarks/results/optimize.json`` (``optimize_quick.json`` with ``--quick``).
+Every run also reports the mesh health along the way (``history.mesh_quality``: minimum triangle quality and
+flipped faces at every evaluated step, ``min_quality_hist`` / ``n_flipped_hist``). ``--health`` runs only the
+comparison of :data:`HEALTH_VARIANTS` with shift-invert.
+Results: ``benchmarks/results/optimize.json`` (``optimize_quick.json`` with ``--quick``, ``optimize_health.json``
+with ``--health``).
 """
 
 from __future__ import annotations
@@ -40,6 +46,14 @@ from jaxspectral import _optimize as jo  # noqa: E402
 
 K = 20
 EXTRA: dict = {}  # extra isospectralize options from the command line (--reject-flips)
+#: --health: label -> isospectralize options (``lr_rel``: learning rate in mean edge lengths)
+HEALTH_VARIANTS: dict[str, dict] = {
+    "adam (preset)": {},
+    "adam + quality barrier": {"quality_fraction": 0.8, "weights": jo.IsoWeights(quality=1.0)},
+    "large steps (uniform Adam)": {"parameterization": "large_steps", "large_steps_lambda": 10.0},
+    "large steps (Adam, lambda 0.2)": {"parameterization": "large_steps", "large_steps_lambda": 0.2,
+                                       "optimizer": "adam"},
+}
 
 
 def load_pair(quick: bool):
@@ -72,9 +86,19 @@ def dense_spectrum_fn(mesh, k):
     return fn
 
 
+def _mean_edge(mesh) -> float:
+    e = np.asarray(mesh.vertices)[np.asarray(mesh.edges)]
+    return float(np.mean(np.linalg.norm(e[:, 0] - e[:, 1], axis=1)))
+
+
 def run_one(mesh, target, steps, label, **kw):
+    kw = {**EXTRA, **kw}
+    if kw.get("optimizer") == "adam":  # Adam at the preset's learning rate (0.04 mean edge lengths)
+        import optax
+
+        kw["optimizer"] = optax.adam(0.04 * _mean_edge(mesh))
     t0 = time.perf_counter()
-    res = jo.isospectralize(mesh, target, K, steps, **{**EXTRA, **kw})
+    res = jo.isospectralize(mesh, target, K, steps, **kw)
     total = time.perf_counter() - t0
     w = np.asarray(js.spectrum(res.mesh, K + 1, method="shift_invert")[0])
     h = res.history
@@ -86,10 +110,14 @@ def run_one(mesh, target, steps, label, **kw):
         "final_error": float(np.mean(np.abs(w[1:] / target[1 : K + 1] - 1))),
         "solver_iterations_mean": float(np.mean(h.solver_iterations[1:])) if len(h.loss) > 1 else None,
         "all_converged": bool(h.converged.all()), **q,
+        "min_quality_hist": float(min(h.mesh_quality["min_quality"].min(), q["min_quality"])),
+        "n_flipped_hist": int(max(h.mesh_quality["n_flipped"].max(), q["n_flipped"])),
+        "initial_min_quality": float(h.mesh_quality["min_quality"][0]),
     }
     print(f"  {label:<26} n={row['n']:6d} steps={row['steps']:4d} step={ms(row['step_median_s']):>8} ms "
           f"first={row['first_step_s']:.1f} s err {row['initial_error']:.4f} -> {row['final_error']:.4f} "
           f"flipped={q['n_flipped']} degenerate={q['n_degenerate']} min_q={q['min_quality']:.3f} "
+          f"(run: min_q {row['min_quality_hist']:.3f}, flipped {row['n_flipped_hist']}) "
           f"it={row['solver_iterations_mean']}", flush=True)
     return row
 
@@ -101,6 +129,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--baseline-steps-4k", type=int, default=5, help="dense baseline steps at 4k (slow)")
     ap.add_argument("--full", action="store_true", help="also shift-invert at 16k")
     ap.add_argument("--reject-flips", action="store_true", help="optimize_shape's flip safeguard on")
+    ap.add_argument("--health", action="store_true", help="only the mesh-health comparison (HEALTH_VARIANTS)")
     ap.add_argument("--name", default=None, help="results file name (default optimize / optimize_quick)")
     ap.add_argument("--results-dir", default=None)
     args = ap.parse_args(argv)
@@ -110,6 +139,8 @@ def main(argv: list[str] | None = None) -> dict:
     v, f, vt, name = load_pair(args.quick)
     levels = (0,) if args.quick else (0, 1, 2)
     print(f"{name}, k = {K}, {steps} steps")
+    if args.health:
+        return health(args, v, f, vt, name, steps, levels)
     rows, warm_cold = [], []
     for lvl in levels:
         vs, fs, vts = subdivide(v, f, vt, lvl)
@@ -149,6 +180,21 @@ def main(argv: list[str] | None = None) -> dict:
                "batch": {"B": B, "n": base.n_vertices, "timings": tim, "meshes_per_s": throughput}}
     out_name = args.name or ("optimize_quick" if args.quick else "optimize")
     path = write_results(out_name, payload, args.results_dir)
+    print(f"wrote {path}")
+    return payload
+
+
+def health(args, v, f, vt, name, steps, levels) -> dict:
+    rows = []
+    for lvl in levels:
+        vs, fs, vts = subdivide(v, f, vt, lvl)
+        mesh, tmesh = js.Mesh(vs, fs), js.Mesh(vts, fs)
+        target = np.asarray(js.spectrum(tmesh, K + 1, method="shift_invert")[0])
+        for label, kw in HEALTH_VARIANTS.items():
+            rows.append(run_one(mesh, target, steps, label, method="shift_invert", **kw))
+    payload = {"quick": args.quick, "problem": name, "k": K, "steps": steps, "health": rows}
+    path = write_results(args.name or ("optimize_health_quick" if args.quick else "optimize_health"), payload,
+                         args.results_dir)
     print(f"wrote {path}")
     return payload
 

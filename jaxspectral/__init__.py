@@ -34,11 +34,13 @@ from ._descriptors import wks_landmarks as wks_landmarks
 from ._eigsh import DENSE_MAX_N as DENSE_MAX_N
 from ._eigsh import EigshInfo as EigshInfo
 from ._eigsh import HostFactorPreconditioner as HostFactorPreconditioner
+from ._eigsh import complete_cluster_k as complete_cluster_k
 from ._eigsh import default_preconditioner as default_preconditioner
 from ._eigsh import default_shift as default_shift
 from ._eigsh import eigsh as eigsh
 from ._eigsh import relative_residuals as relative_residuals
 from ._eigsh import spectrum as spectrum
+from ._eigvjp import GradientWarning as GradientWarning
 from ._eigvjp import attach_vjp as attach_vjp
 from ._errors import MeshError as MeshError
 from ._errors import MeshWarning as MeshWarning
@@ -69,6 +71,14 @@ from ._io import from_trimesh as from_trimesh
 from ._io import load_mesh as load_mesh
 from ._io import save_mesh as save_mesh
 from ._io import to_trimesh as to_trimesh
+from ._largesteps import DifferentialSystem as DifferentialSystem
+from ._largesteps import ScaleByUniformAdamState as ScaleByUniformAdamState
+from ._largesteps import from_differential as from_differential
+from ._largesteps import parameterization_matrix as parameterization_matrix
+from ._largesteps import scale_by_uniform_adam as scale_by_uniform_adam
+from ._largesteps import to_differential as to_differential
+from ._largesteps import uniform_adam as uniform_adam
+from ._largesteps import uniform_laplacian as uniform_laplacian
 from ._lobpcg import LobpcgResult as LobpcgResult
 from ._lobpcg import lobpcg as lobpcg
 from ._match import MatchResult as MatchResult
@@ -77,7 +87,6 @@ from ._mesh import Mesh as Mesh
 from ._operators import boundary_vertices as boundary_vertices
 from ._operators import cotangent_weights as cotangent_weights
 from ._operators import dirichlet_laplacian as dirichlet_laplacian
-from ._operators import dirichlet_spectrum as dirichlet_spectrum
 from ._operators import edge_pattern as edge_pattern
 from ._operators import face_gradient as face_gradient
 from ._operators import graph_laplacian as graph_laplacian
@@ -93,11 +102,15 @@ from ._optimize import AdamState as AdamState
 from ._optimize import IsoWeights as IsoWeights
 from ._optimize import OptimizeHistory as OptimizeHistory
 from ._optimize import OptimizeResult as OptimizeResult
+from ._optimize import ShapeOptimizer as ShapeOptimizer
+from ._optimize import ShapeState as ShapeState
+from ._optimize import StepInfo as StepInfo
 from ._optimize import adam_init as adam_init
 from ._optimize import adam_update as adam_update
 from ._optimize import area_change as area_change
 from ._optimize import bilaplacian_smoothness as bilaplacian_smoothness
 from ._optimize import cosine_decay as cosine_decay
+from ._optimize import decay_schedule as decay_schedule
 from ._optimize import eigenvalue_error as eigenvalue_error
 from ._optimize import eigenvalue_loss as eigenvalue_loss
 from ._optimize import flip_barrier as flip_barrier
@@ -119,8 +132,11 @@ from ._refine import icp_refine as icp_refine
 from ._refine import zoomout as zoomout
 from ._refine import zoomout_k2 as zoomout_k2
 from ._refine import zoomout_lowpass_weights as zoomout_lowpass_weights
+from ._repair import RepairResult as RepairResult
+from ._repair import repair_mesh as repair_mesh
 from ._sparse import SparsityPattern as SparsityPattern
 from ._sparse import SymmetricSparse as SymmetricSparse
+from ._spectra import dirichlet_spectrum as dirichlet_spectrum
 from ._topology import Topology as Topology
 
 __version__ = "0.1.0"

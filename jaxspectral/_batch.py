@@ -16,6 +16,7 @@ With ``"dense"`` and ``"shift_invert"`` everything stays differentiable with res
 
 from __future__ import annotations
 
+import functools
 from functools import partial
 from typing import Any
 
@@ -114,6 +115,29 @@ def batch_hks(mesh: Mesh, vertices: Any, k: int, times: Any, mass: str = "lumped
     return jax.vmap(lambda w, U: hks(w, U, times, scaled=scaled))(evals, evecs)
 
 
+@functools.lru_cache(maxsize=32)
+def _sharded_program(devices: tuple, k: int, mass: str, method: str, items: tuple):
+    """The jitted ``shard_map`` program of :func:`sharded_spectrum`, built once per device set and options (its
+    traces are then cached by ``jit`` per mesh connectivity and batch shape), so a repeated call compiles
+    nothing."""
+    dmesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    spec = PartitionSpec("batch")
+    kwargs = dict(items)
+
+    def local(mesh, v):
+        def one(x):
+            C, M = laplacian(mesh.replace(vertices=x), mass=mass)
+            return eigsh(C, M, k, method, return_info=True, **kwargs)
+
+        # lax.map, not vmap, over a device's slice: a batched dense eigh inside shard_map deadlocked the
+        # multi-device CPU runtime (>= 2 meshes per device, jax 0.10.2); the devices still run in parallel
+        return jax.lax.map(one, v)
+
+    # check_vma=False: eigsh's internals (callbacks, conds) have device-invariant branches
+    fn = jax.shard_map(local, mesh=dmesh, in_specs=(PartitionSpec(), spec), out_specs=spec, check_vma=False)
+    return jax.jit(fn), NamedSharding(dmesh, spec)
+
+
 def sharded_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", method: str = "dense",
                      devices: Any = None, **kwargs: Any):
     """:func:`batch_spectrum` spread over devices: the batch axis is sharded over a 1-D ``jax.sharding.Mesh``
@@ -122,7 +146,8 @@ def sharded_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", me
     The batch is padded (repeating its last mesh) to a multiple of the device count and the padding dropped
     (then the result is assembled on the host and returned unsharded).
     ``method`` is ``"dense"`` or ``"shift_invert"`` (host callbacks run per device); LOBPCG's host
-    preconditioners are not sharded.
+    preconditioners are not sharded. The compiled program is cached per device set, options, connectivity and
+    batch shape: a second call with the same shapes compiles nothing.
 
     Parameters
     ----------
@@ -130,47 +155,41 @@ def sharded_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", me
         Default ``jax.devices()``.
 
     **kwargs
-        :func:`jaxspectral.eigsh` options; ``throw`` defaults to False here (check ``info.converged`` with
-        ``return_info=True``).
+        :func:`jaxspectral.eigsh` options. ``throw`` (default True, as :func:`eigsh`) raises a ``RuntimeError``
+        naming the batch members that did not converge; the check runs on the host after the sharded solve
+        (``equinox.error_if`` callbacks inside the program, one per device, were seen to deadlock the
+        multi-device CPU runtime), so the program itself runs with ``throw=False``.
 
     Returns
     -------
-    evals (B, k), evecs (B, n, k): arrays sharded over the batch axis when ``B`` is a multiple of the device
-    count, equal to :func:`batch_spectrum`.
+    evals (B, k), evecs (B, n, k) (and :class:`EigshInfo` with (B, ...) fields with ``return_info=True``): arrays
+    sharded over the batch axis when ``B`` is a multiple of the device count, equal to :func:`batch_spectrum`.
     """
     if method not in ("dense", "shift_invert"):
         raise ValueError(f"sharded_spectrum supports method 'dense' or 'shift_invert'; got {method!r}")
     vertices = _check(mesh, vertices)
-    devices = list(jax.devices() if devices is None else devices)
+    devices = tuple(jax.devices() if devices is None else devices)
     nd = len(devices)
     B = vertices.shape[0]
     pad = (-B) % nd
     if pad:
         vertices = jnp.concatenate([vertices, jnp.repeat(vertices[-1:], pad, axis=0)])
-    dmesh = jax.sharding.Mesh(np.array(devices), ("batch",))
-    spec = PartitionSpec("batch")
-    vertices = jax.device_put(vertices, NamedSharding(dmesh, spec))
-    # no in-kernel convergence check (equinox.error_if is a host callback: concurrent callbacks from several
-    # devices were seen to deadlock the multi-device CPU runtime); pass return_info=True and check ``converged``
-    kwargs.setdefault("throw", False)
+    throw = bool(kwargs.pop("throw", True))
+    return_info = bool(kwargs.pop("return_info", False))
     items = tuple(sorted(kwargs.items()))
-
-    def one(x):
-        C, M = laplacian(mesh.replace(vertices=x), mass=mass)
-        return eigsh(C, M, k, method, **dict(items))
-
-    def local(v):
-        # lax.map, not vmap, over a device's slice: a batched dense eigh inside shard_map deadlocked the
-        # multi-device CPU runtime (>= 2 meshes per device, jax 0.10.2); the devices still run in parallel
-        return jax.lax.map(one, v)
-
-    # check_vma=False: the convergence check (equinox.error_if, a cond) has device-invariant branches
-    fn = jax.jit(jax.shard_map(local, mesh=dmesh, in_specs=spec, out_specs=spec, check_vma=False))
-    out = fn(vertices)
+    fn, sharding = _sharded_program(devices, int(k), mass, method, items + (("throw", False),))
+    out = fn(mesh, jax.device_put(vertices, sharding))
     if pad:
         # drop the padding without compiling a cross-device gather: assemble the shards on the host
         out = jax.tree_util.tree_map(lambda x: jnp.asarray(_host_concat(x)[:B]), out)
-    return out
+    converged = np.asarray(out[2].converged)[:B]
+    if throw and not converged.all():
+        bad = np.flatnonzero(~converged.all(axis=1))
+        raise RuntimeError(
+            f"sharded_spectrum(method={method!r}): batch members {bad[:10].tolist()} ({bad.size} of {B}) did not "
+            "converge for every pair; pass throw=False, return_info=True and inspect info.converged"
+        )
+    return out if return_info else out[:2]
 
 
 def _host_concat(x: jax.Array) -> np.ndarray:

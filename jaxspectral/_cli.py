@@ -12,6 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ._progress import progress_bar
+
 
 def _setup(dtype: str) -> None:
     import jax
@@ -19,11 +21,26 @@ def _setup(dtype: str) -> None:
     jax.config.update("jax_enable_x64", dtype == "float64")
 
 
+def _load_file(path: str, dtype: str, strict: bool = False):
+    """``load_mesh``, its ``MeshWarning`` s (one per kind of defect) printed as ``jaxspectral: warning: ...``."""
+    import jaxspectral as js
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", js.MeshWarning)
+        mesh = js.load_mesh(path, strict=strict, dtype=dtype)
+    for w in caught:
+        if issubclass(w.category, js.MeshWarning):
+            print(f"jaxspectral: warning: {path}: {w.message}", file=sys.stderr)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return mesh
+
+
 def _load(args):
     import jaxspectral as js
 
     if args.mesh is not None:
-        return js.load_mesh(args.mesh, dtype=args.dtype), args.mesh
+        return _load_file(args.mesh, args.dtype, args.strict), args.mesh
     mesh = js.shapes.by_name(args.shape, args.resolution, dtype=args.dtype)
     return mesh, f"shapes.{args.shape}" + (f"({args.resolution})" if args.resolution is not None else "()")
 
@@ -33,18 +50,28 @@ def _spectrum(args) -> int:
 
     _setup(args.dtype)
     mesh, name = _load(args)
+    n_all = mesh.n_vertices
+    kept = None
+    if not mesh.topology.referenced.all():  # zero mass, no spectrum: solve on the used vertices, rows kept below
+        mesh, kept = mesh.remove_unreferenced()
     t0 = time.perf_counter()
     evals, evecs, info = js.spectrum(mesh, args.k, mass=args.mass, method=args.method, return_info=True)
     evals = np.asarray(evals)
+    evecs = np.asarray(evecs)
     dt = time.perf_counter() - t0
-    print(f"# {name}: {mesh.n_vertices} vertices, {mesh.n_faces} faces, area {float(mesh.total_area):.6g}")
+    print(f"# {name}: {n_all} vertices, {mesh.n_faces} faces, area {float(mesh.total_area):.6g}")
+    if kept is not None:
+        print(f"# {n_all - kept.size} unreferenced vertices left out of the eigenproblem (eigenvectors are 0 there)")
+        lifted = np.zeros((n_all, evecs.shape[1]), evecs.dtype)
+        lifted[kept] = evecs
+        evecs = lifted
     print(f"# first {args.k} eigenvalues of C phi = lambda M phi (mass={args.mass}, method={args.method}, "
           f"{args.dtype}), max relative residual {float(np.max(np.asarray(info.residuals))):.2e}, {dt:.2f} s")
     for i, lam in enumerate(evals):
         print(f"{i:4d}  {lam:.12g}")
     if args.out:
         if args.out.endswith(".npz"):
-            np.savez(args.out, evals=evals, evecs=np.asarray(evecs))
+            np.savez(args.out, evals=evals, evecs=evecs)
         else:
             np.savetxt(args.out, evals)
         print(f"# wrote {args.out}")
@@ -93,8 +120,8 @@ def _match(args) -> int:
         if not os.path.isdir(out_dir):
             raise ValueError(f"--out {args.out!r}: directory {out_dir!r} does not exist")
     t0 = time.perf_counter()
-    mesh_a = js.load_mesh(args.mesh_a, dtype=args.dtype)
-    mesh_b = js.load_mesh(args.mesh_b, dtype=args.dtype)
+    mesh_a = _load_file(args.mesh_a, args.dtype, args.strict)
+    mesh_b = _load_file(args.mesh_b, args.dtype, args.strict)
     n_a, n_b = mesh_a.n_vertices, mesh_b.n_vertices
     print(f"# A = {args.mesh_a}: {n_a} vertices, {mesh_a.n_faces} faces")
     print(f"# B = {args.mesh_b}: {n_b} vertices, {mesh_b.n_faces} faces")
@@ -146,7 +173,9 @@ def _match(args) -> int:
         t1 = time.perf_counter()
         if args.dtype != "float64":  # evaluate in float64 whatever the matching precision (host factorisations)
             _setup("float64")
-            mesh_a = js.load_mesh(args.mesh_a, dtype="float64")
+            with warnings.catch_warnings():  # reported when A was loaded above
+                warnings.simplefilter("ignore", js.MeshWarning)
+                mesh_a = js.load_mesh(args.mesh_a, strict=args.strict, dtype="float64")
         maps = {"fitted": np.asarray(res.p2p_fit, dtype=np.int64)}
         if refine is not None:
             maps[f"refined ({args.refine})"] = p2p
@@ -212,12 +241,15 @@ def _demo(args) -> int:
     ell = js.shapes.ellipsoid(sub)
     target = jnp.asarray(np.asarray(js.spectrum(js.shapes.icosphere(sub, radius=0.75), 10)[0]))
 
-    def loss(v):
+    def loss_and_evals(v):
         lam, _ = js.spectrum(ell.replace(vertices=v), 10)
-        return jnp.sum(((lam[1:] - target[1:]) / jnp.arange(1, 10)) ** 2)
+        return jnp.sum(((lam[1:] - target[1:]) / jnp.arange(1, 10)) ** 2), lam
 
-    value_and_grad = jax.jit(jax.value_and_grad(loss))
-    l0, g = value_and_grad(ell.vertices)
+    def loss(v):
+        return loss_and_evals(v)[0]
+
+    value_and_grad = jax.jit(jax.value_and_grad(loss_and_evals, has_aux=True))
+    (l0, _), g = value_and_grad(ell.vertices)
     d = jnp.asarray(np.random.default_rng(0).standard_normal(ell.vertices.shape))
     h = 1e-6
     fd = (loss(ell.vertices + h * d) - loss(ell.vertices - h * d)) / (2 * h)
@@ -225,9 +257,16 @@ def _demo(args) -> int:
           f"(custom VJP, no unrolling):\n   directional derivative {float(jnp.vdot(g, d)):.8e}, central difference "
           f"{float(fd):.8e}")
     v, t0 = ell.vertices, time.perf_counter()
-    for _ in range(10):
-        _, g = value_and_grad(v)
-        v = v - 2e-3 * g / jnp.abs(g).max()  # normalised gradient step
+    bar = progress_bar(10, {"auto": "auto", "always": True, "never": False}[args.progress], desc="   gradient steps")
+    with bar:
+        for _ in range(10):
+            t_step = time.perf_counter()
+            (value, lam), g = value_and_grad(v)
+            v = v - 2e-3 * g / jnp.abs(g).max()  # normalised gradient step
+            err = float(js.eigenvalue_error(lam[1:], target[1:]))
+            bar.set_postfix_str(f"loss={float(value):.4e}  eig_error={err:.3e}  "
+                                f"{(time.perf_counter() - t_step) * 1e3:.0f} ms/step", refresh=False)
+            bar.update()
     print(f"   10 normalised gradient steps: loss {float(l0):.5f} -> {float(loss(v)):.5f} "
           f"[{time.perf_counter() - t0:.2f} s]")
 
@@ -249,8 +288,14 @@ def _demo(args) -> int:
     return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``jaxspectral`` console script."""
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of the ``jaxspectral`` command (its subcommands ``spectrum``, ``match``, ``demo``).
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The parser :func:`main` uses; the documentation's CLI reference is generated from it.
+    """
     from .shapes import NAMES
 
     parser = argparse.ArgumentParser(prog="jaxspectral", description="Differentiable spectral geometry in JAX.")
@@ -264,7 +309,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     sp.add_argument("--mass", choices=["lumped", "voronoi", "fem"], default="lumped")
     sp.add_argument("--method", choices=["auto", "dense", "shift_invert", "lobpcg"], default="auto")
     sp.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    sp.add_argument("--out", help="write eigenvalues (.txt) or eigenvalues and eigenvectors (.npz)")
+    sp.add_argument("--out", help="write eigenvalues (.txt) or eigenvalues and eigenvectors (.npz, one row per "
+                    "vertex of the file)")
+    sp.add_argument("--strict", action="store_true",
+                    help="reject duplicate faces, non-manifold edges/vertices and zero-area faces (default: warn "
+                    "and compute the spectrum of the faces as given, as libigl does)")
     mt = sub.add_parser(
         "match", help="point-to-point map between two meshes with functional maps",
         description="Match mesh B to mesh A: descriptors, a functional map fit, refinement, and a vertex map "
@@ -287,11 +336,31 @@ def main(argv: Sequence[str] | None = None) -> int:
     mt.add_argument("--gt", metavar="FILE",
                     help="ground-truth map in the --out format: print the geodesic error x1000 of the maps")
     mt.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    mt.add_argument("--strict", action="store_true",
+                    help="reject duplicate faces, non-manifold edges/vertices and zero-area faces (default: warn)")
     mt.add_argument("--engine", choices=["auto", "jax", "numpy"], default="auto",
                     help="compiled JAX programs or NumPy/SciPy (no compilation); auto: NumPy on the CPU")
     dm = sub.add_parser("demo", help="run the library's main job on built-in shapes")
     dm.add_argument("--quick", action="store_true", help="smaller shapes")
-    args = parser.parse_args(argv)
+    dm.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
+                    help="progress bar of the gradient steps on stderr (default auto: only on a terminal)")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``jaxspectral`` console script.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Arguments without the program name; default ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        Exit status: 0 on success, 2 for a user error (bad file, bad option value), reported on stderr.
+    """
+    args = build_parser().parse_args(argv)
     import jax
 
     x64 = jax.config.jax_enable_x64  # commands set the precision; restore it for in-process callers (tests)

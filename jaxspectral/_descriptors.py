@@ -9,6 +9,20 @@ Zero eigenvalues (one per connected component) are detected relative to the spec
 References: Sun, Ovsjanikov & Guibas 2009 (HKS); Aubry, Schlickewei & Cremers 2011 (WKS); Bronstein & Kokkinos
 2010 (scale-invariant HKS); Rustamov 2007 (GPS); Reuter, Wolter & Peinecke 2006 (Shape-DNA); Coifman & Lafon 2006
 (diffusion distance); Levy 2006 (manifold harmonics).
+
+Exact gradients at repeated eigenvalues: ``hks``, ``hks_landmarks``, ``wks``, ``wks_landmarks``, ``heat_kernel``,
+``heat_diffusion`` and ``diffusion_distance`` are functions of the kernels ``sum_i f(lambda_i) phi_i phi_i^T``,
+smooth in the mesh where eigenvalues repeat (spheres, symmetric shapes) as long as ``k`` ends a cluster. Their
+derivative inside a cluster needs ``f'(lambda) phi_i^T W phi_j`` (the Daleckii-Krein divided differences), which
+the eigenvalue and eigenvector cotangents of ordinary autodiff cannot carry; these functions have a custom VJP
+that sends it to the eigensolver's VJP (:func:`jaxspectral._eigvjp.cluster_coupling_cotangent`), so their gradients
+through :func:`jaxspectral.eigsh` are exact on every method. What stays inexact or undefined: quantities that
+depend on single eigenpairs inside a cluster (``gps``, ``spectral_embedding``, one eigenvector or eigenvalue at
+a crossing: no derivative exists), parameters derived from single eigenvalues of a cluster (``hks_times`` /
+``wks_energies`` use ``lambda_max``; pass fixed times / energies when differentiating on symmetric shapes), and
+``sihks`` (not covered). ``lowpass`` and ``project`` / ``reconstruct`` of whole clusters need no coupling
+(``f = 1``). The coupling cotangent assumes the eigenpairs come from the eigensolver (a loss that treats
+``evecs`` as free parameters would see it as an extra term): pass ``exact_clusters=False`` then.
 """
 
 from __future__ import annotations
@@ -21,6 +35,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
+from ._eigvjp import cluster_coupling_cotangent
 from ._sparse import SymmetricSparse
 
 __all__ = [
@@ -120,9 +135,75 @@ def _signature_set(kind: str, evals: Array, evecs: Array, landmarks: Array | Non
     return xp.concatenate(d, axis=1)[:, ::step]
 
 
-@partial(jax.jit, static_argnames=("scaled",))
+# -- exact in-cluster gradients (module docstring) ----------------------------------------------------------------
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _cluster_exact(value_fn, coupling_fn, evals, evecs, args):
+    return value_fn(evals, evecs, *args)
+
+
+def _cluster_exact_fwd(value_fn, coupling_fn, evals, evecs, args):
+    out, vjp = jax.vjp(lambda w, u, a: value_fn(w, u, *a), evals, evecs, args)
+    return out, (evals, evecs, args, vjp)
+
+
+def _cluster_exact_bwd(value_fn, coupling_fn, res, out_bar):
+    evals, evecs, args, vjp = res
+    w_bar, u_bar, a_bar = vjp(out_bar)
+    D = coupling_fn(evals, evecs, out_bar, *args)
+    return w_bar, u_bar + cluster_coupling_cotangent(evals, evecs, D), a_bar
+
+
+_cluster_exact.defvjp(_cluster_exact_fwd, _cluster_exact_bwd)
+
+
+def _with_coupling(exact: bool, value_fn, coupling_fn, evals, evecs, *args):
+    """``value_fn(evals, evecs, *args)``, with the in-cluster coupling term in its VJP when ``exact``."""
+    if not exact:
+        return value_fn(evals, evecs, *args)
+    return _cluster_exact(value_fn, coupling_fn, evals, evecs, args)
+
+
+def _elementwise_derivative(fn, evals: Array, *params) -> tuple[Array, Array]:
+    """``c = fn(evals, *params)`` and ``dc = d c / d lambda`` for coefficients that depend on each eigenvalue
+    alone (one forward-mode pass with a tangent of ones)."""
+    return jax.jvp(lambda w: fn(w, *params), (evals,), (jnp.ones_like(evals),))
+
+
+def _sym(A: Array) -> Array:
+    return 0.5 * (A + A.T)
+
+
+def _signature_value(coef_fn, scaled, evals, evecs, *params):
+    return _signature(evecs, coef_fn(evals, *params), scaled)
+
+
+def _signature_coupling(coef_fn, scaled, evals, evecs, y_bar, *params):
+    """``D_ij = sum_{x,t} y_bar[x, t] s_t c'_t(lambda) phi_i(x) phi_j(x)`` for ``y = (phi^2 @ c.T) * s``."""
+    c, dc = _elementwise_derivative(coef_fn, evals, *params)  # (T, k)
+    W = (y_bar * _scale(c, scaled)[None, :]) @ dc  # (n, k)
+    return _sym((evecs * W).T @ evecs)
+
+
+def _landmark_value(coef_fn, scaled, evals, evecs, landmarks, *params):
+    return _landmark_signature(evecs, landmarks, coef_fn(evals, *params), scaled)
+
+
+def _landmark_coupling(coef_fn, scaled, evals, evecs, y_bar, landmarks, *params):
+    """``y[x, j T + t] = sum_i s_t c_ti phi_i(l_j) phi_i(x)``: the kernels ``K_t`` at (landmark, vertex) pairs."""
+    c, dc = _elementwise_derivative(coef_fn, evals, *params)  # (T, k)
+    dc = dc * _scale(c, scaled)[:, None]
+    n, p = evecs.shape[0], landmarks.shape[0]
+    Wt = y_bar.reshape(n, p, -1) @ dc  # (n, p, k): sum_t y_bar[x, p, t] dc[t, i]
+    U = jnp.sum(Wt * evecs[landmarks][None, :, :], axis=1)  # (n, k): sum_p Wt[x, p, i] phi_i(l_p)
+    return _sym(U.T @ evecs)
+
+
+@partial(jax.jit, static_argnames=("scaled", "exact_clusters"))
 def hks(
-    evals: Float[Array, " k"], evecs: Float[Array, "n k"], times: Float[Array, " t"], scaled: bool = False
+    evals: Float[Array, " k"], evecs: Float[Array, "n k"], times: Float[Array, " t"], scaled: bool = False,
+    exact_clusters: bool = True,
 ) -> Float[Array, "n t"]:
     """Heat kernel signature ``HKS(x, t) = sum_i exp(-t lambda_i) phi_i(x)^2``.
 
@@ -134,21 +215,26 @@ def hks(
         Diffusion times (e.g. :func:`hks_times`).
     scaled : bool
         Divide each column by ``sum_i exp(-t lambda_i)`` (the scaled HKS of pyFM / Sun et al.).
+    exact_clusters : bool
+        Exact gradients at repeated eigenvalues through the eigensolver's VJP (module docstring); False for
+        plain autodiff (e.g. when ``evecs`` are free parameters, not eigensolver output).
 
     Returns
     -------
     (n, t) array; equals ``pyFM.signatures.HKS_functions.HKS(evals, evecs, times, scaled)``.
     """
-    return _signature(evecs, _hks_coefs(evals, times), scaled)
+    return _with_coupling(exact_clusters, partial(_signature_value, _hks_coefs, scaled),
+                          partial(_signature_coupling, _hks_coefs, scaled), evals, evecs, jnp.asarray(times))
 
 
-@partial(jax.jit, static_argnames=("scaled",))
+@partial(jax.jit, static_argnames=("scaled", "exact_clusters"))
 def hks_landmarks(
     evals: Float[Array, " k"],
     evecs: Float[Array, "n k"],
     landmarks: Int[Array, " p"],
     times: Float[Array, " t"],
     scaled: bool = False,
+    exact_clusters: bool = True,
 ) -> Float[Array, "n pt"]:
     """Heat kernel map from landmarks: column ``j * t + s`` is ``k_{t_s}(landmark_j, .)``.
 
@@ -158,7 +244,9 @@ def hks_landmarks(
     -------
     (n, p * t) array.
     """
-    return _landmark_signature(evecs, landmarks, _hks_coefs(evals, times), scaled)
+    return _with_coupling(exact_clusters, partial(_landmark_value, _hks_coefs, scaled),
+                          partial(_landmark_coupling, _hks_coefs, scaled), evals, evecs, jnp.asarray(landmarks),
+                          jnp.asarray(times))
 
 
 @partial(jax.jit, static_argnames=("n_tau", "n_freq"))
@@ -221,13 +309,14 @@ def _wks_coefs(evals: Array, energies: Array, sigma, xp: ModuleType = jnp) -> Ar
     return xp.where(keep[None, :], c, 0.0)
 
 
-@partial(jax.jit, static_argnames=("scaled",))
+@partial(jax.jit, static_argnames=("scaled", "exact_clusters"))
 def wks(
     evals: Float[Array, " k"],
     evecs: Float[Array, "n k"],
     energies: Float[Array, " e"],
     sigma: float | Array,
     scaled: bool = False,
+    exact_clusters: bool = True,
 ) -> Float[Array, "n e"]:
     """Wave kernel signature ``WKS(x, e) = sum_i exp(-(e - log lambda_i)^2 / (2 sigma^2)) phi_i(x)^2``.
 
@@ -238,10 +327,12 @@ def wks(
     -------
     (n, e) array.
     """
-    return _signature(evecs, _wks_coefs(evals, energies, sigma), scaled)
+    sigma = jnp.asarray(sigma, evals.dtype)
+    return _with_coupling(exact_clusters, partial(_signature_value, _wks_coefs, scaled),
+                          partial(_signature_coupling, _wks_coefs, scaled), evals, evecs, jnp.asarray(energies), sigma)
 
 
-@partial(jax.jit, static_argnames=("scaled",))
+@partial(jax.jit, static_argnames=("scaled", "exact_clusters"))
 def wks_landmarks(
     evals: Float[Array, " k"],
     evecs: Float[Array, "n k"],
@@ -249,9 +340,13 @@ def wks_landmarks(
     energies: Float[Array, " e"],
     sigma: float | Array,
     scaled: bool = False,
+    exact_clusters: bool = True,
 ) -> Float[Array, "n pe"]:
     """Wave kernel map from landmarks, column ``j * e + s`` for landmark j and energy s (pyFM's ``lm_WKS``)."""
-    return _landmark_signature(evecs, landmarks, _wks_coefs(evals, energies, sigma), scaled)
+    sigma = jnp.asarray(sigma, evals.dtype)
+    return _with_coupling(exact_clusters, partial(_landmark_value, _wks_coefs, scaled),
+                          partial(_landmark_coupling, _wks_coefs, scaled), evals, evecs, jnp.asarray(landmarks),
+                          jnp.asarray(energies), sigma)
 
 
 # -- other spectral quantities ----------------------------------------------------------------------------------
@@ -279,39 +374,94 @@ def shape_dna(evals: Float[Array, " k"], area: float | Array | None = None, norm
     return evals * area
 
 
-@jax.jit
+def _heat_coefs(evals: Array, t: Array) -> Array:
+    return jnp.exp(-t * evals)
+
+
+def _heat_kernel_value(evals, evecs, t, sources):
+    return (evecs[sources] * _heat_coefs(evals, t)[None, :]) @ evecs.T
+
+
+def _heat_kernel_coupling(evals, evecs, y_bar, t, sources):
+    _, dc = _elementwise_derivative(_heat_coefs, evals, t)
+    return dc[:, None] * _sym(evecs[sources].T @ (y_bar @ evecs))
+
+
+@partial(jax.jit, static_argnames=("exact_clusters",))
 def heat_kernel(
-    evals: Float[Array, " k"], evecs: Float[Array, "n k"], t: float | Array, sources: Int[Array, " p"]
+    evals: Float[Array, " k"], evecs: Float[Array, "n k"], t: float | Array, sources: Int[Array, " p"],
+    exact_clusters: bool = True,
 ) -> Float[Array, "p n"]:
     """Rows ``k_t(source, x) = sum_i exp(-t lambda_i) phi_i(source) phi_i(x)`` of the heat kernel, (p, n).
 
     The kernel of ``exp(-t Delta)`` with respect to the area measure (``heat_diffusion`` of a unit mass at a
-    vertex divided by its mass).
+    vertex divided by its mass). ``exact_clusters``: as :func:`hks`.
     """
-    return (evecs[sources] * jnp.exp(-t * evals)[None, :]) @ evecs.T
+    t = jnp.asarray(t, evals.dtype)
+    return _with_coupling(exact_clusters, _heat_kernel_value, _heat_kernel_coupling, evals, evecs, t,
+                          jnp.asarray(sources))
 
 
-@jax.jit
-def heat_diffusion(
-    f: Float[Array, "n ..."], evals: Float[Array, " k"], evecs: Float[Array, "n k"], mass: SymmetricSparse, t
-) -> Float[Array, "n ..."]:
-    """Diffuse ``f`` for time ``t`` in the truncated basis: ``Phi exp(-t Lambda) Phi^T M f``."""
+def _heat_diffusion_value(evals, evecs, f, mass, t):
     c = project(f, evecs, mass)
-    w = jnp.exp(-t * evals).reshape((-1,) + (1,) * (c.ndim - 1))
+    w = _heat_coefs(evals, t).reshape((-1,) + (1,) * (c.ndim - 1))
     return reconstruct(c * w, evecs)
 
 
-@jax.jit
-def diffusion_distance(
-    evals: Float[Array, " k"], evecs: Float[Array, "n k"], t: float | Array, sources: Int[Array, " p"]
-) -> Float[Array, "p n"]:
-    """Diffusion distance (Coifman & Lafon) ``D_t(s, x) = sqrt(sum_i exp(-2 t lambda_i) (phi_i(s) - phi_i(x))^2)``
-    from each source to every vertex, (p, n). Zero at the source (finite gradients via a safe sqrt)."""
-    w = jnp.exp(-t * evals)
-    emb = evecs * w[None, :]
-    d2 = jnp.sum((emb[sources][:, None, :] - emb[None, :, :]) ** 2, axis=-1)
+def _heat_diffusion_coupling(evals, evecs, y_bar, f, mass, t):
+    _, dc = _elementwise_derivative(_heat_coefs, evals, t)
+    n = evecs.shape[0]
+    a = evecs.T @ y_bar.reshape(n, -1)  # (k, m)
+    b = evecs.T @ (mass @ f).reshape(n, -1)  # (k, m)
+    return dc[:, None] * _sym(a @ b.T)
+
+
+@partial(jax.jit, static_argnames=("exact_clusters",))
+def heat_diffusion(
+    f: Float[Array, "n ..."], evals: Float[Array, " k"], evecs: Float[Array, "n k"], mass: SymmetricSparse, t,
+    exact_clusters: bool = True,
+) -> Float[Array, "n ..."]:
+    """Diffuse ``f`` for time ``t`` in the truncated basis: ``Phi exp(-t Lambda) Phi^T M f``. ``exact_clusters``:
+    as :func:`hks`."""
+    t = jnp.asarray(t, evals.dtype)
+    return _with_coupling(exact_clusters, _heat_diffusion_value, _heat_diffusion_coupling, evals, evecs, f, mass,
+                          t)
+
+
+def _diffusion_d2(evals, evecs, t, sources):
+    emb = evecs * _heat_coefs(evals, t)[None, :]
+    return jnp.sum((emb[sources][:, None, :] - emb[None, :, :]) ** 2, axis=-1)
+
+
+def _diffusion_distance_value(evals, evecs, t, sources):
+    d2 = _diffusion_d2(evals, evecs, t, sources)
     pos = d2 > 0
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, d2, 1.0)), 0.0)
+
+
+def _diffusion_distance_coupling(evals, evecs, y_bar, t, sources):
+    """``d2(s, x) = K(s, s) + K(x, x) - 2 K(s, x)`` with ``K = sum_i exp(-2 t lambda_i) phi_i phi_i^T``."""
+    _, dc = _elementwise_derivative(_heat_coefs, evals, 2.0 * t)
+    d2 = _diffusion_d2(evals, evecs, t, sources)
+    pos = d2 > 0
+    g = jnp.where(pos, y_bar / (2.0 * jnp.sqrt(jnp.where(pos, d2, 1.0))), 0.0)  # d loss / d d2, (p, n)
+    A = evecs[sources]
+    cross = A.T @ (g @ evecs)
+    H = (A * jnp.sum(g, axis=1)[:, None]).T @ A + (evecs * jnp.sum(g, axis=0)[:, None]).T @ evecs - cross - cross.T
+    return dc[:, None] * _sym(H)
+
+
+@partial(jax.jit, static_argnames=("exact_clusters",))
+def diffusion_distance(
+    evals: Float[Array, " k"], evecs: Float[Array, "n k"], t: float | Array, sources: Int[Array, " p"],
+    exact_clusters: bool = True,
+) -> Float[Array, "p n"]:
+    """Diffusion distance (Coifman & Lafon) ``D_t(s, x) = sqrt(sum_i exp(-2 t lambda_i) (phi_i(s) - phi_i(x))^2)``
+    from each source to every vertex, (p, n). Zero at the source (finite gradients via a safe sqrt).
+    ``exact_clusters``: as :func:`hks`."""
+    t = jnp.asarray(t, evals.dtype)
+    return _with_coupling(exact_clusters, _diffusion_distance_value, _diffusion_distance_coupling, evals, evecs,
+                          t, jnp.asarray(sources))
 
 
 @partial(jax.jit, static_argnames=("scaling",))

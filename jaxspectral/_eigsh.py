@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import threading
+import warnings
 from collections import OrderedDict
 from types import ModuleType
 from typing import Any, Literal, NamedTuple
@@ -17,7 +19,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 from jaxtyping import Array, Bool, Float, Int
 
-from ._eigvjp import attach_vjp
+from ._eigvjp import GradientWarning, attach_vjp, cut_cluster
 from ._factor import factorize_spd
 from ._lobpcg import as_pytree_callable, block_size, lobpcg
 from ._mesh import Mesh
@@ -27,6 +29,7 @@ from ._sparse import SparsityPattern, SymmetricSparse
 __all__ = [
     "EigshInfo",
     "HostFactorPreconditioner",
+    "complete_cluster_k",
     "default_preconditioner",
     "eigsh",
     "spectrum",
@@ -57,12 +60,22 @@ class EigshInfo(NamedTuple):
         start ``x0`` for a nearby problem (cat, k = 100, after a 1e-4-diagonal perturbation: 14 iterations from
         the block against 16 from the k eigenvectors padded with random columns and 20 cold). Dense and
         shift-invert: the eigenvectors (n, k). No derivative flows through it.
+    next_eigenvalue : float array
+        ``lambda_{k+1}``: exact for dense and shift-invert (ARPACK computes one pair more), the Rayleigh quotient
+        of the first guard column (an upper bound) for LOBPCG; NaN when ``k = n - 1``.
+    split_cluster : bool array
+        ``lambda_{k+1}`` lies in the cluster of some kept eigenvalue (within ``gap * max|lambda|``, the VJP's
+        cluster rule): ``k`` cuts a repeated eigenvalue, the forward result is fine but gradients through the
+        cut cluster's pairs do not exist (the backward pass raises with ``throw=True``, warns otherwise). Round
+        ``k`` up with :func:`complete_cluster_k`.
     """
 
     iterations: Int[Array, ""]
     residuals: Float[Array, " k"]
     converged: Bool[Array, " k"]
     block: Float[Array, "n b"]
+    next_eigenvalue: Float[Array, ""]
+    split_cluster: Bool[Array, ""]
 
 
 def default_shift(M: SymmetricSparse, C: SymmetricSparse | None = None) -> Array:
@@ -151,8 +164,11 @@ ARPACK_TOL = 0.0
 def _scipy_eigsh(cp, mp, k, sigma, cd, co, md, mo):
     Cs = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
     Ms = _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
-    w, U = arpack_shift_invert(Cs, Ms, k, sigma)
-    return w.astype(cd.dtype), U.astype(cd.dtype)
+    # one pair more than asked: lambda_{k+1} tells the VJP whether k cuts a cluster
+    extra = 1 if k + 1 < cp.n else 0
+    w, U = arpack_shift_invert(Cs, Ms, k + extra, sigma)
+    nxt = np.asarray(w[k] if extra else np.nan, cd.dtype)
+    return w[:k].astype(cd.dtype), U[:, :k].astype(cd.dtype), nxt
 
 
 def arpack_shift_invert(
@@ -160,8 +176,8 @@ def arpack_shift_invert(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` eigenpairs of ``C phi = lambda M phi`` nearest ``sigma < 0`` (the smallest), ascending, by ARPACK
     in shift-invert mode with a sparse Cholesky factor of ``C - sigma M``; float64 NumPy arrays (k,), (n, k).
-    The host solve behind ``eigsh(method="shift_invert")``, deterministic (fixed start vector), to ARPACK's
-    relative tolerance ``ARPACK_TOL``."""
+    The host solve behind ``eigsh(method="shift_invert")`` (which asks for ``k + 1`` to learn ``lambda_{k+1}``),
+    deterministic (fixed start vector), to ARPACK's relative tolerance ``ARPACK_TOL``."""
     n = C.shape[0]
     v0 = np.ones(n) + np.linspace(0.0, 1.0, n)  # deterministic start vector
     # sigma < 0 (checked by eigsh): C - sigma M is positive definite, and a Cholesky factor (CHOLMOD when installed)
@@ -173,59 +189,79 @@ def arpack_shift_invert(
     return w[order], U[:, order]
 
 
-def _shift_invert(C: SymmetricSparse, M: SymmetricSparse, k: int, sigma: float) -> tuple[Array, Array]:
+def _shift_invert(C: SymmetricSparse, M: SymmetricSparse, k: int, sigma: float) -> tuple[Array, Array, Array]:
     dtype = C.dtype
     n = C.shape[0]
-    out = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, k), dtype))
+    out = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, k), dtype), jax.ShapeDtypeStruct((), dtype))
     fn = functools.partial(_scipy_eigsh, C.pattern, M.pattern, k, sigma)
     return jax.pure_callback(fn, out, C.diag, C.offdiag, M.diag, M.offdiag, vmap_method="sequential")
 
 
 class _FactorCache:
-    """Host factors of ``C + shift M`` keyed by a digest of the patterns and values, least recently used first out.
+    """Host factors of ``C + shift M`` keyed by a SHA-1 digest of the patterns and values, least recently used
+    first out; thread-safe (one lock for the store, one per factor for its solves), since callbacks of sharded or
+    threaded programs run concurrently.
 
-    It keeps at least ``size`` factors and more while their matrices have at most ``max_rows`` rows in all: a
-    ``vmap`` of B meshes (callbacks run one batch member after the other) needs B factors at once, or every CG /
-    LOBPCG iteration of the backward pass refactorises every mesh (measured: B = 5 icospheres, 121 factorisations
-    instead of 10 with a 4-entry cache)."""
+    The digest is computed once per solve (:meth:`digest`, one callback before an LOBPCG loop or a backward CG),
+    not on every application: :meth:`solve` receives it with the values, which it reads only to refactorise an
+    evicted entry. It keeps at least ``size`` factors and more while their matrices have at most ``max_rows`` rows
+    in all: a ``vmap`` of B meshes (callbacks run one batch member after the other) needs B factors at once, or
+    every CG / LOBPCG iteration of the backward pass refactorises every mesh (measured: B = 5 icospheres, 121
+    factorisations instead of 10 with a 4-entry cache)."""
 
     def __init__(self, size: int = 4, max_rows: int = 200_000):
         self.size = size
         self.max_rows = max_rows
-        self.store: OrderedDict[str, tuple[Any, int]] = OrderedDict()
+        self.store: OrderedDict[bytes, tuple[Any, int, threading.Lock]] = OrderedDict()
+        self.lock = threading.Lock()
+        self.n_digests = 0  # digests computed so far (tests count them)
 
     def _over(self) -> bool:
-        return len(self.store) > self.size and sum(n for _, n in self.store.values()) > self.max_rows
+        return len(self.store) > self.size and sum(e[1] for e in self.store.values()) > self.max_rows
 
-    def solve(self, cp, mp, cd, co, md, mo, shift, R):
+    def digest(self, cp, mp, cd, co, md, mo, shift) -> np.ndarray:
+        """SHA-1 (20 bytes, uint8) of the patterns, dtype and values of ``C + shift M``."""
         h = hashlib.sha1(f"{cp._digest}/{mp._digest}/{np.asarray(cd).dtype}".encode())
         for a in (cd, co, md, mo, shift):
             h.update(np.ascontiguousarray(a).tobytes())
-        key = h.hexdigest()
-        entry = self.store.get(key)
+        with self.lock:
+            self.n_digests += 1
+        return np.frombuffer(h.digest(), np.uint8).copy()
+
+    def solve(self, cp, mp, key, cd, co, md, mo, shift, R):
+        key = np.asarray(key, np.uint8).tobytes()
+        with self.lock:
+            entry = self.store.get(key)
+            if entry is not None:
+                self.store.move_to_end(key)
         if entry is None:
             A = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
             A = A + float(shift) * _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
-            factor = factorize_spd(A)
-            self.store[key] = (factor, A.shape[0])
-            while self._over():
-                self.store.popitem(last=False)
-        else:
-            factor = entry[0]
-            self.store.move_to_end(key)
+            new = (factorize_spd(A), A.shape[0], threading.Lock())
+            with self.lock:
+                entry = self.store.setdefault(key, new)  # a concurrent miss may have stored it first
+                while self._over():
+                    self.store.popitem(last=False)
         R = np.asarray(R)
-        return factor.solve(R).astype(R.dtype)
+        with entry[2]:
+            return entry[0].solve(R).astype(R.dtype)
 
 
 _FACTORS = _FactorCache()
 
 
+def _factor_key(C: SymmetricSparse, M: SymmetricSparse, shift: Array) -> Array:
+    fn = functools.partial(_FACTORS.digest, C.pattern, M.pattern)
+    return jax.pure_callback(fn, jax.ShapeDtypeStruct((20,), jnp.uint8), C.diag, C.offdiag, M.diag, M.offdiag,
+                             shift, vmap_method="sequential")
+
+
 def _host_shifted_solve(aux, R: Array) -> Array:
-    """``(C + shift M)^{-1} R`` by a cached host LU factorisation (preconditioner of the exact VJP)."""
-    C, M, shift = aux
+    """``(C + shift M)^{-1} R`` by a cached host factorisation, ``aux = (C, M, shift, key)``."""
+    C, M, shift, key = aux
     fn = functools.partial(_FACTORS.solve, C.pattern, M.pattern)
     return jax.pure_callback(
-        fn, jax.ShapeDtypeStruct(R.shape, R.dtype), C.diag, C.offdiag, M.diag, M.offdiag, shift, R,
+        fn, jax.ShapeDtypeStruct(R.shape, R.dtype), key, C.diag, C.offdiag, M.diag, M.offdiag, shift, R,
         vmap_method="sequential",
     )
 
@@ -235,16 +271,29 @@ def _apply_preconditioner(preconditioner, R: Array) -> Array:
 
 
 class HostFactorPreconditioner(eqx.Module):
-    """``R -> (C + shift M)^{-1} R`` by a SciPy LU factorisation made inside the host callback and cached by a
-    digest of the matrix values: works under ``jit`` (no concrete values needed at build time), survives as long
-    as the values do, and refactors only when they change. CPU default of LOBPCG and of the exact VJP."""
+    """``R -> (C + shift M)^{-1} R`` by a host sparse Cholesky factorisation made inside the host callback and
+    cached by a digest of the matrix values: works under ``jit`` (no concrete values needed at build time),
+    survives as long as the values do, and refactors only when they change. CPU default of LOBPCG and of the
+    exact VJP.
+
+    ``key`` is the digest; :meth:`prepare` computes it (one callback) so that repeated applications, an LOBPCG
+    loop or a backward CG, do not rehash the values. Without it every application hashes them first.
+    """
 
     C: SymmetricSparse
     M: SymmetricSparse
     shift: Array
+    key: Array | None = None
+
+    def prepare(self) -> HostFactorPreconditioner:
+        """The same preconditioner with its factor key computed (a no-op when it already has one)."""
+        if self.key is not None:
+            return self
+        return HostFactorPreconditioner(self.C, self.M, self.shift, _factor_key(self.C, self.M, self.shift))
 
     def __call__(self, R: Array) -> Array:
-        return _host_shifted_solve((self.C, self.M, self.shift), R)
+        p = self.prepare()
+        return _host_shifted_solve((p.C, p.M, p.shift, p.key), R)
 
 
 # -- checks ----------------------------------------------------------------------------------------------------------
@@ -267,29 +316,39 @@ def _check_args(C: Any, M: Any, k: Any, method: str) -> None:
         raise ValueError(f"unknown method {method!r}; expected 'auto', 'dense', 'shift_invert' or 'lobpcg'")
     concrete = not any(isinstance(x, jax.core.Tracer) for x in (C.diag, C.offdiag, M.diag, M.offdiag))
     if concrete:
-        for name, arr in (("stiffness diagonal", C.diag), ("stiffness off-diagonal", C.offdiag),
-                          ("mass diagonal", M.diag), ("mass off-diagonal", M.offdiag)):
-            if bool(jnp.all(jnp.isfinite(arr))):  # reduced on the device; the host copy only to name the entry
+        # one fused device reduction and one transfer of six flags; the host copies below only on failure
+        ok = np.asarray(_input_flags(C.diag, C.offdiag, M.diag, M.offdiag))
+        if ok.all():
+            return
+        for i, (name, arr) in enumerate((("stiffness diagonal", C.diag), ("stiffness off-diagonal", C.offdiag),
+                                         ("mass diagonal", M.diag), ("mass off-diagonal", M.offdiag))):
+            if ok[i]:
                 continue
             a = np.asarray(arr)
             bad = np.flatnonzero(~np.isfinite(a))
-            if bad.size:
-                raise ValueError(f"{name} entry {bad[0]} is {a[bad[0]]} ({bad.size} non-finite): check the vertex "
-                                 "coordinates (jaxspectral.Mesh validates them) and degenerate faces")
-        md = np.asarray(M.diag)
-        bad = np.flatnonzero(~(md > 0))
-        if bad.size:
+            raise ValueError(f"{name} entry {bad[0]} is {a[bad[0]]} ({bad.size} non-finite): check the vertex "
+                             "coordinates (jaxspectral.Mesh validates them) and degenerate faces")
+        if not ok[4]:
+            md = np.asarray(M.diag)
+            bad = np.flatnonzero(~(md > 0))
             raise ValueError(
                 f"mass matrix is not positive definite: diagonal entry {bad[0]} is {md[bad[0]]} ({bad.size} "
                 "non-positive); unreferenced vertices? see Mesh.remove_unreferenced()"
             )
         cd = np.asarray(C.diag)
         bad = np.flatnonzero(cd < 0)
-        if bad.size:
-            raise ValueError(
-                f"stiffness is not positive semi-definite: diagonal entry {bad[0]} is {cd[bad[0]]} < 0; pass the "
-                "PSD stiffness (jaxspectral.laplacian, i.e. -igl.cotmatrix), not the negative cotangent matrix"
-            )
+        raise ValueError(
+            f"stiffness is not positive semi-definite: diagonal entry {bad[0]} is {cd[bad[0]]} < 0; pass the "
+            "PSD stiffness (jaxspectral.laplacian, i.e. -igl.cotmatrix), not the negative cotangent matrix"
+        )
+
+
+@jax.jit
+def _input_flags(cd: Array, co: Array, md: Array, mo: Array) -> Array:
+    """Finite stiffness diagonal / off-diagonal, finite mass diagonal / off-diagonal, positive mass diagonal,
+    non-negative stiffness diagonal: the eager value checks of :func:`eigsh` as one device reduction."""
+    fin = [jnp.all(jnp.isfinite(a)) for a in (cd, co, md, mo)]
+    return jnp.stack(fin + [jnp.all(md > 0), jnp.all(cd >= 0)])
 
 
 def _choose(method: str, n: int, x0) -> str:
@@ -360,8 +419,12 @@ def eigsh(
     return_info : bool
         Also return :class:`EigshInfo`.
     throw : bool
-        Raise (also under ``jit``, via ``equinox.error_if``) if some pair did not converge. With
-        ``throw=False`` check ``info.converged``.
+        Raise (also under ``jit``, via ``equinox.error_if``) if some pair did not converge, and in the backward
+        pass if a gradient is undefined or inexact: the loss depends on pairs of a cluster that ``k`` cuts
+        (``lambda_{k+1}`` within the ``gap`` rule of a kept eigenvalue), or the exact VJP's projected CG did not
+        converge. With ``throw=False``: check ``info.converged`` and ``info.split_cluster``; the backward pass then
+        warns (:class:`jaxspectral.GradientWarning`) instead of raising, and so does an eager call whose ``k``
+        cuts a cluster.
 
     Returns
     -------
@@ -373,6 +436,13 @@ def eigsh(
     -----
     Gradients never pass through the iterations: all methods share the custom VJP of
     :func:`jaxspectral._eigvjp.attach_vjp`, whose cotangents live on the sparse patterns of ``C`` and ``M``.
+
+    Choose ``k`` at the end of a cluster of equal eigenvalues (symmetric shapes: spheres have multiplicities
+    ``2l + 1``) when differentiating: :func:`complete_cluster_k` rounds ``k`` up.
+
+    Input checks: called eagerly, the values are checked (finite, positive mass diagonal, non-negative stiffness
+    diagonal) by one device reduction; under ``jit`` / ``vmap`` they cannot be (the values are traced), and
+    non-finite input shows up as non-converged pairs (``throw``).
 
     Examples
     --------
@@ -405,12 +475,21 @@ def eigsh(
                 "nearby meshes)"
             )
         preconditioner = default_preconditioner(jax.lax.stop_gradient(C), jax.lax.stop_gradient(M))
-    return _eigsh_impl(C, M, x0, preconditioner, k=k, chosen=chosen, sigma=float(sigma), tol=tol,
-                       maxiter=int(maxiter), guard=guard, vjp=vjp, gap=gap, return_info=return_info, throw=throw)
+    evals, evecs, info = _eigsh_impl(C, M, x0, preconditioner, k=k, chosen=chosen, sigma=float(sigma), tol=tol,
+                                     maxiter=int(maxiter), guard=guard, vjp=vjp, gap=gap, throw=throw)
+    if not throw and not isinstance(info.split_cluster, jax.core.Tracer) and bool(info.split_cluster):
+        warnings.warn(
+            f"k = {k} ends inside a cluster of repeated eigenvalues (lambda_{k + 1} = "
+            f"{float(info.next_eigenvalue):.6g} equals a kept one): the eigenpairs are fine, but gradients through "
+            f"the cut cluster's pairs do not exist; k = {k} -> jaxspectral.complete_cluster_k(...) gives a k that "
+            "ends a cluster", GradientWarning, stacklevel=2)
+    if return_info:
+        return evals, evecs, info
+    return evals, evecs
 
 
 @eqx.filter_jit
-def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, guard, vjp, gap, return_info, throw):
+def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, guard, vjp, gap, throw):
     """The solve of :func:`eigsh` after argument checks, compiled as one program per shape and method (arrays
     traced, everything else static), so eager callers do not pay op-by-op dispatch and compilation."""
     n = C.shape[0]
@@ -422,13 +501,17 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
     if chosen == "dense":
         w_all, U_all = _dense_full(Cs, Ms)
         evals, evecs = w_all[:k], U_all[:, :k]
+        next_eval = w_all[k]
         vjp_prec, aux = "dense", (w_all, U_all)
     elif chosen == "shift_invert":
-        evals, evecs = _shift_invert(Cs, Ms, k, sigma)
-        vjp_prec, aux = _host_shifted_solve, (Cs, Ms, shift)
+        evals, evecs, next_eval = _shift_invert(Cs, Ms, k, sigma)
+        # the backward pass keys the factor once (prepare) and reuses it across its CG iterations
+        vjp_prec, aux = _apply_preconditioner, HostFactorPreconditioner(Cs, Ms, jnp.asarray(shift))
     else:
         if preconditioner is None:
             preconditioner = default_preconditioner(Cs, Ms, shift)
+        if hasattr(preconditioner, "prepare"):
+            preconditioner = preconditioner.prepare()  # once, not per LOBPCG iteration (and reused by the VJP)
         b = block_size(k, n, guard)
         if x0 is None:
             x0 = jax.random.normal(jax.random.key(0), (n, b), dtype)
@@ -438,6 +521,11 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
         res = lobpcg(Cs, Ms, jax.lax.stop_gradient(jnp.asarray(x0, dtype)), k, preconditioner=preconditioner,
                      shift=shift, tol=tol, maxiter=maxiter)
         evals, evecs, iterations, block = res.eigenvalues, res.eigenvectors, res.iterations, res.block
+        if block.shape[1] > k:  # the first guard column's Rayleigh quotient: an upper bound on lambda_{k+1}
+            g = block[:, k]
+            next_eval = jnp.vdot(g, Cs @ g) / jnp.vdot(g, Ms @ g)
+        else:
+            next_eval = jnp.asarray(jnp.nan, dtype)
         vjp_prec, aux = _apply_preconditioner, preconditioner
     evecs = _fix_signs(evecs)
     block = jax.lax.stop_gradient(evecs if block is None else block)
@@ -452,10 +540,13 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
             f"eigsh(method={chosen!r}) did not converge to tol={tol:g} for every pair: raise maxiter, use a "
             "better preconditioner, or pass throw=False and inspect info.converged",
         )
-    evals, evecs = attach_vjp(C, M, evals, evecs, mode=vjp, gap=gap, preconditioner=vjp_prec, aux=aux)
-    if return_info:
-        return evals, evecs, EigshInfo(iterations, residuals, converged, block)
-    return evals, evecs
+    next_eval = jax.lax.stop_gradient(next_eval)
+    vjp_gap = float(np.sqrt(jnp.finfo(dtype).eps)) if gap is None else float(gap)
+    split = jnp.any(cut_cluster(jax.lax.stop_gradient(evals), next_eval, vjp_gap))
+    evals, evecs = attach_vjp(C, M, evals, evecs, mode=vjp, gap=vjp_gap, preconditioner=vjp_prec, aux=aux,
+                              next_eval=next_eval, throw=throw)
+    info = EigshInfo(iterations, residuals, converged, block, next_eval, split)
+    return evals, evecs, info
 
 
 def default_preconditioner(C: SymmetricSparse, M: SymmetricSparse, shift=None):
@@ -486,3 +577,50 @@ def spectrum(
     """
     C, M = laplacian(mesh, mass=mass)
     return eigsh(C, M, k, method, **kwargs)
+
+
+def complete_cluster_k(evals: Any, k: int, gap: float | None = None) -> int:
+    """The smallest ``k' >= k`` that does not cut a cluster of (numerically) equal eigenvalues.
+
+    Gradients through eigenpairs need ``lambda_{k'} < lambda_{k'+1}`` beyond the VJP's cluster rule
+    (``|lambda_i - lambda_j| <= gap * max|lambda|``, see :func:`eigsh`). Compute a few pairs more than you need,
+    then ask for the ``k`` to use.
+
+    Parameters
+    ----------
+    evals : (K,) array
+        Ascending eigenvalues with ``K > k`` (e.g. ``eigsh(C, M, k + 10)[0]``).
+    k : int
+        The number of pairs wanted.
+    gap : float, optional
+        The relative cluster tolerance (default ``sqrt(eps)`` of the dtype, :func:`eigsh`'s).
+
+    Returns
+    -------
+    int
+        ``k'`` with ``k <= k' < K``.
+
+    Raises
+    ------
+    ValueError
+        If every ``k' < K`` cuts a cluster (compute more eigenvalues).
+
+    Examples
+    --------
+    >>> import jaxspectral as js
+    >>> C, M = js.laplacian(js.shapes.icosphere(2))
+    >>> evals, _ = js.eigsh(C, M, 12, method="dense")
+    >>> js.complete_cluster_k(evals, 3)  # multiplicities 1, 3, 5 on a sphere
+    4
+    """
+    w = np.asarray(evals)
+    if w.ndim != 1:
+        raise ValueError(f"evals must be a 1-D array of ascending eigenvalues; got shape {w.shape}")
+    if not isinstance(k, int | np.integer) or not 1 <= k < w.size:
+        raise ValueError(f"k must be an int with 1 <= k < len(evals) = {w.size}; got {k!r}")
+    gap = float(np.sqrt(np.finfo(w.dtype).eps)) if gap is None else float(gap)
+    for kk in range(int(k), w.size):
+        scale = np.max(np.abs(w[:kk]))
+        if abs(w[kk] - w[kk - 1]) > gap * (scale if scale > 0 else 1.0):
+            return kk
+    raise ValueError(f"every k' in [{k}, {w.size - 1}] cuts a cluster of {w.size} eigenvalues: compute more")

@@ -32,14 +32,39 @@ how a perturbation splits the cluster; that term (``f'(lambda) sum_{ij} (phi_i^T
 cannot be recovered from the cotangents ``(lam_bar, phi_bar)`` and is omitted: the rule then returns the
 derivative with the cluster's splitting restricted to the current basis (for the 1/i weights the derivative
 does not exist at all). Away from exact repetition (gaps above the threshold) the rule is the exact one.
+
+Spectral functions at repeated eigenvalues. For ``F = sum_i f(lambda_i) phi_i phi_i^T`` (heat kernels, HKS, WKS,
+diffusion distances) and complete clusters, the exact derivative is the Daleckii-Krein rule: with
+``H = Phi^T (dL/dF) Phi``, ``Cbar_in = Phi (f^[1] o H) Phi^T`` and ``Mbar_in = -Phi (g^[1] o H) Phi^T``,
+``g = lambda f``, ``f^[1]_ij = (f(lambda_i) - f(lambda_j)) / (lambda_i - lambda_j)`` (``f'`` on a cluster). Off
+clusters the terms above
+give exactly this; inside a cluster they miss ``D_ij = f'(lambda) H_ij`` (``i != j``), which ``(lam_bar, phi_bar)``
+cannot carry. Such losses (the descriptor functions of :mod:`jaxspectral._descriptors`) send it through the one
+part of ``phi_bar`` that a well-defined loss leaves zero: the antisymmetric in-cluster part of
+``G = phi_bar^T Phi``, the gauge direction (a loss invariant to rotations ``Phi_c Q`` of a cluster's basis has
+``G_c`` symmetric). :func:`cluster_coupling_cotangent` encodes ``D`` as ``phi_bar += Phi B`` with ``B^T E = a``
+(``E = Phi_c^T Phi_c`` per cluster, ``a`` antisymmetric with ``a_ij = D_ij`` for ``i < j``); the backward pass
+below decodes ``a``, removes ``Phi B`` from ``phi_bar`` and adds ``Cbar += Phi D Phi^T``, ``Mbar -= Phi (D lambda)
+Phi^T``. A loss of the cluster projectors alone has ``a = 0``: nothing changes for it.
+
+Failures it reports (never a silent gradient): the rule needs ``lambda_k < lambda_{k+1}``. When ``k`` cuts a
+cluster (``lambda_{k+1} - lambda_j <= gap * max|lambda|`` for some kept ``j``) the pairs of the cut cluster have
+no derivative (their basis is arbitrary and the cut eigenvalues are not differentiable), and the out-of-subspace
+solve for them is singular. The forward solvers pass ``lambda_{k+1}`` (``next_eval``; NaN when unknown) and the
+backward pass flags a cotangent that touches a cut cluster, and any projected-CG column that did not converge:
+``throw=True`` raises (``equinox.error_if``, also under ``jit``), ``throw=False`` warns from the host
+(:class:`GradientWarning`, through ``jax.debug.callback``) and returns the rule with the cut cluster's
+out-of-subspace term dropped (not a derivative: there is none).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from functools import partial
 from typing import Any
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,7 +72,19 @@ from jaxtyping import Array, Float
 
 from ._sparse import SymmetricSparse
 
-__all__ = ["attach_vjp", "pattern_outer", "projected_cg"]
+__all__ = [
+    "GradientWarning",
+    "attach_vjp",
+    "cluster_coupling_cotangent",
+    "cut_cluster",
+    "pattern_outer",
+    "projected_cg",
+]
+
+
+class GradientWarning(UserWarning):
+    """The eigenpairs' reverse-mode rule could not give an exact gradient (a cut cluster or an unconverged
+    projected solve) and ``throw=False`` asked for a warning instead of an error."""
 
 
 def pattern_outer(A: SymmetricSparse, U: Float[Array, "n c"], V: Float[Array, "n c"]) -> SymmetricSparse:
@@ -141,62 +178,149 @@ def _gap_matrix(evals: Array, gap: float) -> tuple[Array, Array]:
     return jnp.where(close, 0.0, 1.0 / jnp.where(close, 1.0, d)), close.astype(evals.dtype)
 
 
+def _cluster_masks(evals: Array, gap: float) -> tuple[Array, Array]:
+    """The cluster relation (k, k) (pairs within ``gap * max|lambda|``, diagonal included) and its off-diagonal."""
+    _, close = _gap_matrix(evals, gap)
+    off = close * (1.0 - jnp.eye(evals.shape[0], dtype=close.dtype))
+    return close, off
+
+
+def _coupling_basis(evecs: Array, close: Array, a: Array) -> Array:
+    """``B`` (k, k) with ``B^T E_c = a`` on each cluster (``E_c = Phi_c^T Phi_c``, ``a`` antisymmetric and zero across
+    clusters): ``B = -E^{-1} a`` with ``E`` the block-diagonal part of ``Phi^T Phi``. Skipped (zeros) when ``a`` is."""
+
+    def solve(a):
+        E = close * (evecs.T @ evecs)  # block diagonal over the clusters (sorted eigenvalues: contiguous blocks)
+        return -jnp.linalg.solve(E, a)
+
+    return jax.lax.cond(jnp.any(a != 0), solve, jnp.zeros_like, a)
+
+
+def cluster_coupling_cotangent(
+    evals: Float[Array, " k"], evecs: Float[Array, "n k"], D: Float[Array, "k k"], gap: float | None = None
+) -> Float[Array, "n k"]:
+    """The eigenvector cotangent that carries a symmetric in-cluster coupling ``D`` to the eigenpairs' VJP.
+
+    ``D_ij`` (pairs ``i != j`` of one cluster; other entries are ignored) is the coefficient of
+    ``phi_i^T (dC - lambda dM) phi_j`` in the derivative of the loss: for ``F = sum_i f(lambda_i) phi_i phi_i^T``,
+    ``D_ij = f'(lambda) phi_i^T (dL/dF) phi_j``. Add the result to the loss's own ``phi_bar`` (see the module
+    docstring). Returns zeros when no two eigenvalues are within ``gap * max|lambda|``.
+    """
+    dtype = jnp.result_type(evecs)
+    gap = float(np.sqrt(np.finfo(dtype).eps)) if gap is None else float(gap)
+    close, off = _cluster_masks(evals, gap)
+    upper = jnp.triu(off * 0.5 * (D + D.T), 1)
+    a = upper - upper.T
+    return evecs @ _coupling_basis(evecs, close, a)
+
+
+def cut_cluster(evals: Float[Array, " k"], next_eval: Float[Array, ""], gap: float) -> Array:
+    """Mask ``(k,)`` of the kept pairs in the same cluster as ``lambda_{k+1} = next_eval`` (all False when
+    ``next_eval`` is NaN, i.e. unknown): ``|lambda_{k+1} - lambda_j| <= gap * max_i |lambda_i|``, the cluster rule
+    of the VJP."""
+    scale = jnp.max(jnp.abs(evals))
+    return jnp.abs(next_eval - evals) <= gap * jnp.where(scale > 0, scale, 1.0)
+
+
+_CUT_MESSAGE = (
+    "eigenpair gradient undefined: k ends inside a cluster of repeated eigenvalues (lambda_k ~ lambda_(k+1)) and "
+    "the loss depends on the cut cluster's pairs; choose k at the end of a cluster "
+    "(jaxspectral.complete_cluster_k) or make the loss independent of those pairs"
+)
+_CG_MESSAGE = (
+    "eigenpair gradient inexact: the exact VJP's projected CG did not converge for some eigenvector cotangent "
+    "(a near-repeated eigenvalue at the truncation?); raise cg_maxiter, pick k at a wider eigenvalue gap "
+    "(jaxspectral.complete_cluster_k), or use vjp='truncated'"
+)
+
+
+def _warn_host(cut: Any, unconverged: Any) -> None:
+    if bool(np.asarray(cut)):
+        warnings.warn(_CUT_MESSAGE, GradientWarning, stacklevel=2)
+    if bool(np.asarray(unconverged)):
+        warnings.warn(_CG_MESSAGE, GradientWarning, stacklevel=2)
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _attach(config, C, M, evals, evecs, aux):
+def _attach(config, C, M, evals, evecs, next_eval, aux):
     return evals, evecs
 
 
-def _attach_fwd(config, C, M, evals, evecs, aux):
-    return (evals, evecs), (C, M, evals, evecs, aux)
+def _attach_fwd(config, C, M, evals, evecs, next_eval, aux):
+    return (evals, evecs), (C, M, evals, evecs, next_eval, aux)
 
 
 def _attach_bwd(config, res, cts):
-    mode, gap, cg_tol, cg_maxiter, precond_fn = config
-    C, M, evals, evecs, aux = res
+    mode, gap, cg_tol, cg_maxiter, precond_fn, throw = config
+    C, M, evals, evecs, next_eval, aux = res
     lam_bar, phi_bar = cts
     lam_bar = jnp.zeros_like(evals) if lam_bar is None else lam_bar
     phi_bar = jnp.zeros_like(evecs) if phi_bar is None else phi_bar
+    cut = cut_cluster(evals, next_eval, gap)
+    touches_cut = jnp.any(cut & ((lam_bar != 0) | jnp.any(phi_bar != 0, axis=0)))
+    unconverged = jnp.asarray(False)
 
     # 1 + 2 + 3: U_c (left factors) for C and M, all paired with right factors phi_i.
     F, close = _gap_matrix(evals, gap)
     G = phi_bar.T @ evecs  # G_ij = <phi_bar_i, phi_j>
+    # the in-cluster coupling of spectral functions, carried by the antisymmetric in-cluster part of G (module
+    # docstring): decode D, remove its carrier Phi B from phi_bar
+    off = close * (1.0 - jnp.eye(evals.shape[0], dtype=close.dtype))
+    a = off * 0.5 * (G - G.T)
+    upper = jnp.triu(a, 1)
+    D = upper + upper.T
+    phi_bar = phi_bar - evecs @ _coupling_basis(evecs, close, a)
+    G = phi_bar.T @ evecs
     left_c = evecs @ (F * G).T  # column i: sum_j K_ij phi_j with K = F * G
-    left_c = left_c + evecs * lam_bar[None, :]
+    left_c = left_c + evecs * lam_bar[None, :] + evecs @ D
     # normalisation, extended to each cluster: keeping Phi_c^T M Phi_c = I fixes the symmetric in-cluster part
     # c_ij = -1/2 phi_j^T dM phi_i (j = i: the unit norm; j != i in a cluster: orthogonality)
     left_m = left_c * evals[None, :] + 0.5 * evecs @ (close * G).T
     if mode == "exact":
         rhs = -(phi_bar - M @ (evecs @ (evecs.T @ phi_bar)))
+        # a cut cluster's columns make the projected operator singular: their out-of-subspace term is dropped
+        # (reported above through ``touches_cut``), so the solve never spins on them
+        rhs = jnp.where(cut[None, :], 0.0, rhs)
         if precond_fn == "dense":
             w = _dense_out_of_subspace(aux, evals, rhs)
         else:
-            prec = None if precond_fn is None else partial(precond_fn, aux)
+            def solve(r):
+                data = aux.prepare() if hasattr(aux, "prepare") else aux  # e.g. a factor key, once per solve
+                prec = None if precond_fn is None else partial(precond_fn, data)
+                w, _, conv = projected_cg(C, M, evals, evecs, r, prec, cg_tol, cg_maxiter)
+                return w, ~jnp.all(conv)
+
             # eigenvalue-only losses have phi_bar = 0: skip the solve (and its preconditioner set-up) entirely
-            w = jax.lax.cond(
-                jnp.any(rhs != 0),
-                lambda r: projected_cg(C, M, evals, evecs, r, prec, cg_tol, cg_maxiter)[0],
-                jnp.zeros_like,
-                rhs,
+            w, unconverged = jax.lax.cond(
+                jnp.any(rhs != 0), solve, lambda r: (jnp.zeros_like(r), jnp.asarray(False)), rhs
             )
         left_c = left_c + w
         left_m = left_m + w * evals[None, :]
     # Cbar = sym(left_c Phi^T), Mbar = -sym(left_m Phi^T), evaluated on the patterns only
     C_bar = pattern_outer(C, left_c, evecs)
     M_bar = -pattern_outer(M, left_m, evecs)
+    if throw:
+        diag = eqx.error_if(C_bar.diag, touches_cut, _CUT_MESSAGE)
+        diag = eqx.error_if(diag, unconverged, _CG_MESSAGE)
+        C_bar = SymmetricSparse(C_bar.pattern, diag, C_bar.offdiag)
+    else:
+        jax.debug.callback(_warn_host, touches_cut, unconverged)
     aux_bar = jax.tree_util.tree_map(_zero_cotangent, aux)
-    return C_bar, M_bar, jnp.zeros_like(evals), jnp.zeros_like(evecs), aux_bar
+    return C_bar, M_bar, jnp.zeros_like(evals), jnp.zeros_like(evecs), jnp.zeros_like(next_eval), aux_bar
 
 
 _attach.defvjp(_attach_fwd, _attach_bwd)
 
 
 def _dense_out_of_subspace(aux, evals: Array, rhs: Array) -> Array:
-    """Exact out-of-subspace solve from a full dense eigendecomposition ``aux = (all_evals, all_evecs, k)``."""
+    """Exact out-of-subspace solve from a full dense eigendecomposition ``aux = (all_evals, all_evecs)``; the
+    columns of a cut cluster arrive with zero right-hand sides (their zero denominators are masked)."""
     all_evals, all_evecs = aux
     k = evals.shape[0]
     rest_vals, rest_vecs = all_evals[k:], all_evecs[:, k:]
     # w_i = sum_{j > k} phi_j (phi_j^T rhs_i) / (lambda_j - lambda_i)
-    coeff = (rest_vecs.T @ rhs) / (rest_vals[:, None] - evals[None, :])
+    d = rest_vals[:, None] - evals[None, :]
+    coeff = jnp.where(d == 0, 0.0, (rest_vecs.T @ rhs) / jnp.where(d == 0, 1.0, d))
     return rest_vecs @ coeff
 
 
@@ -212,6 +336,8 @@ def attach_vjp(
     cg_maxiter: int = 2000,
     preconditioner: Callable | None = None,
     aux: Any = None,
+    next_eval: Any = None,
+    throw: bool = True,
 ) -> tuple[Float[Array, " k"], Float[Array, "n k"]]:
     """Return ``(evals, evecs)`` unchanged, differentiable with respect to ``C`` and ``M`` by the rule above.
 
@@ -232,7 +358,14 @@ def attach_vjp(
         Static function applied with ``aux`` as its data; ``"dense"`` means ``aux = (all_evals, all_evecs)`` of
         a full decomposition and the exact term is evaluated from it.
     aux : pytree
-        Data for the preconditioner (no gradient flows into it).
+        Data for the preconditioner (no gradient flows into it). If it has a ``prepare()`` method, the backward
+        pass calls it once per solve and hands its result to the preconditioner (e.g. to key a host factor once
+        instead of on every CG iteration).
+    next_eval : scalar, optional
+        ``lambda_{k+1}`` (or an upper bound), used to detect a ``k`` that cuts a cluster; unknown if omitted.
+    throw : bool
+        On a cotangent touching a cut cluster, or an unconverged projected-CG column: raise
+        (``equinox.error_if``, also under ``jit``) if True, else warn (:class:`GradientWarning`) from the host.
     """
     if mode not in ("exact", "truncated"):
         raise ValueError(f"vjp must be 'exact' or 'truncated', got {mode!r}")
@@ -242,8 +375,10 @@ def attach_vjp(
     if not gap >= 0:
         raise ValueError(f"gap must be >= 0 (a relative eigenvalue gap), got {gap}")
     cg_tol = (1e-10 if dtype == jnp.float64 else 1e-5) if cg_tol is None else float(cg_tol)
-    config = (mode, gap, cg_tol, int(cg_maxiter), preconditioner)
+    config = (mode, gap, cg_tol, int(cg_maxiter), preconditioner, bool(throw))
     evals = jax.lax.stop_gradient(evals)
     evecs = jax.lax.stop_gradient(evecs)
     aux = jax.lax.stop_gradient(aux)
-    return _attach(config, C, M, evals, evecs, aux)
+    next_eval = jnp.asarray(jnp.nan if next_eval is None else next_eval, evals.dtype)
+    next_eval = jax.lax.stop_gradient(next_eval)
+    return _attach(config, C, M, evals, evecs, next_eval, aux)

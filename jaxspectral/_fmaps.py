@@ -29,6 +29,7 @@ from ._mesh import Mesh
 from ._operators import _gradient_basis
 from ._precond import _ell_arrays
 from ._sparse import SymmetricSparse
+from ._topology import Topology
 
 __all__ = [
     "FmapData",
@@ -75,8 +76,15 @@ def orientation_operators(
     memory (cat, 120 descriptors, k = 35: 0.5 s, against 1.9 s for the per-face form). ``mass`` is unused (the
     operator is integrated) and kept for a signature like :func:`descriptor_operators`'s. An
     orientation-reversing map commutes with ``-ops2`` instead of ``ops2``.
+
+    Raises
+    ------
+    MeshError
+        If the mesh has a non-manifold edge or inconsistently oriented faces (the orientation is undefined),
+        naming the edge.
     """
     del mass
+    mesh.topology.require_oriented("orientation_operators")
     faces = jnp.asarray(mesh.topology.faces)
     n, p = descr.shape
     Q, Psi = _orientation_face_terms(mesh.vertices, faces, descr, evecs)
@@ -111,6 +119,8 @@ def orientation_operators(
 def _orientation_face_terms(vertices: Array, faces: Array, descr: Array, evecs: Array, xp: ModuleType = jnp):
     """``Q[f, c', p] = (area_f / 3) <n_f x grad d_p, g_fc'>`` (m, 3, p) and ``Psi[f] = sum_c Phi[v_fc]`` (m, k) of
     :func:`orientation_operators`; ``xp``: ``jax.numpy`` or ``numpy`` (NumPy engine of :func:`jaxspectral.match`)."""
+    if xp is np:  # the JAX path checks mesh.topology in orientation_operators
+        Topology.from_faces(faces, vertices.shape[0]).require_oriented("orientation_operators")
     basis, area = _gradient_basis(vertices, faces, xp)  # (m, 3 corners, 3 dims), (m,)
     nrm = face_normals(vertices, faces, xp)  # (m, 3)
     # <n x grad d, g_c'> = <grad d, g_c' x n> with grad d = sum_c d[v_c] g_c: Q[f] = K[f] d[faces[f]] with the (3, 3)

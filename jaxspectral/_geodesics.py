@@ -45,6 +45,17 @@ def geodesic_distances(
     (CHOLMOD when installed, else SciPy SuperLU) and applied to blocks of ``block`` sources. ``"dijkstra"``:
     exact shortest paths along mesh edges (an upper bound of the geodesic distance). On a mesh with several
     connected components the distance to a vertex outside the source's component is ``inf`` (both methods).
+
+    Non-manifold meshes: ``"dijkstra"`` works on any mesh (it only uses the edge graph). ``"heat"`` needs every
+    edge to have at most two faces and raises :class:`~jaxspectral.MeshError` naming a non-manifold edge (or
+    duplicated face) otherwise; fans touching at a vertex are fine (the distance passes through the vertex).
+    Zero-area faces have a zero gradient and contribute nothing.
+
+    Raises
+    ------
+    MeshError
+        ``method="heat"`` on a mesh with a non-manifold edge: use ``method="dijkstra"`` or
+        ``jaxspectral.repair_mesh(mesh, split_nonmanifold=True)``.
     """
     sources = np.atleast_1d(np.asarray(sources, dtype=np.int64))
     n = mesh.n_vertices
@@ -58,6 +69,7 @@ def geodesic_distances(
         return scipy.sparse.csgraph.dijkstra(graph, directed=False, indices=sources)
     if method != "heat":
         raise ValueError(f"unknown method {method!r}; expected 'heat' or 'dijkstra'")
+    mesh.topology.require_manifold("heat-method geodesics (use method='dijkstra' on any mesh)", vertices=False)
     mesh64 = mesh.replace(vertices=jnp.asarray(v))
     C, M = laplacian(mesh64, mass="lumped")
     # host factorisations in float64 whatever the working precision (without x64 the operators are float32)

@@ -14,9 +14,15 @@ from ._mesh import Mesh
 __all__ = ["load_mesh", "save_mesh", "to_trimesh", "from_trimesh"]
 
 
-def from_trimesh(tm: trimesh.Trimesh, *, allow_degenerate: bool = False, dtype: Any = None) -> Mesh:
-    """Wrap a ``trimesh.Trimesh`` (its vertices and faces as they are; no processing)."""
-    return Mesh(np.asarray(tm.vertices), np.asarray(tm.faces), allow_degenerate=allow_degenerate, dtype=dtype)
+def from_trimesh(
+    tm: trimesh.Trimesh, *, strict: bool = False, allow_degenerate: bool | None = None, dtype: Any = None
+) -> Mesh:
+    """Wrap a ``trimesh.Trimesh`` (its vertices and faces as they are; no processing).
+
+    ``strict``, ``allow_degenerate`` and ``dtype`` as for :class:`~jaxspectral.Mesh`.
+    """
+    return Mesh(np.asarray(tm.vertices), np.asarray(tm.faces), strict=strict, allow_degenerate=allow_degenerate,
+                dtype=dtype)
 
 
 def to_trimesh(mesh: Mesh) -> trimesh.Trimesh:
@@ -24,15 +30,19 @@ def to_trimesh(mesh: Mesh) -> trimesh.Trimesh:
     return trimesh.Trimesh(np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces), process=False)
 
 
-def load_mesh(path: str | os.PathLike, *, allow_degenerate: bool = False, dtype: Any = None) -> Mesh:
+def load_mesh(
+    path: str | os.PathLike, *, strict: bool = False, allow_degenerate: bool | None = None, dtype: Any = None
+) -> Mesh:
     """Read a triangle mesh (OFF, OBJ, PLY, STL, ... anything trimesh reads) keeping vertex order.
 
     Parameters
     ----------
     path : str or PathLike
         Mesh file; the format follows the extension.
-    allow_degenerate, dtype
-        As for :class:`~jaxspectral.Mesh`.
+    strict, allow_degenerate, dtype
+        As for :class:`~jaxspectral.Mesh`: by default duplicate faces, non-manifold edges and vertices, zero-area
+        faces and unreferenced vertices load with one :class:`~jaxspectral.MeshWarning` per kind of defect
+        (:func:`~jaxspectral.repair_mesh` cleans them); ``strict=True`` raises :class:`MeshError` instead.
 
     Notes
     -----
@@ -45,7 +55,7 @@ def load_mesh(path: str | os.PathLike, *, allow_degenerate: bool = False, dtype:
     FileNotFoundError
         If the file does not exist.
     MeshError
-        If the file holds no triangle mesh, or the mesh is invalid (see :class:`~jaxspectral.Mesh`).
+        If the file holds no triangle mesh, or the mesh is unusable (see :class:`~jaxspectral.Mesh`).
     """
     path = os.fspath(path)
     if not os.path.exists(path):
@@ -53,7 +63,7 @@ def load_mesh(path: str | os.PathLike, *, allow_degenerate: bool = False, dtype:
     loaded = trimesh.load(path, process=False, force="mesh")
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise MeshError(f"{path!r} holds no triangle mesh (got {type(loaded).__name__} without faces)")
-    return from_trimesh(loaded, allow_degenerate=allow_degenerate, dtype=dtype)
+    return from_trimesh(loaded, strict=strict, allow_degenerate=allow_degenerate, dtype=dtype)
 
 
 def save_mesh(mesh: Mesh, path: str | os.PathLike) -> None:

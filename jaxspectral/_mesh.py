@@ -14,7 +14,7 @@ from ._errors import MeshError, MeshWarning
 from ._geometry import face_areas, face_normals, vertex_normals
 from ._topology import Topology
 
-__all__ = ["Mesh"]
+__all__ = ["Mesh", "degenerate_faces"]
 
 # a face is degenerate when its area is below this fraction of its longest squared edge (angles below ~1e-10)
 DEGENERATE_RTOL = 1e-10
@@ -64,7 +64,8 @@ def _as_faces(faces: Any) -> np.ndarray:
     return f.astype(np.int64)
 
 
-def _validate(v: np.ndarray, f: np.ndarray, allow_degenerate: bool) -> Topology:
+def _check_indices(v: np.ndarray, f: np.ndarray) -> None:
+    """The errors no mesh survives: empty, NaN/inf, indices out of range, a face repeating a vertex."""
     n = v.shape[0]
     if n == 0:
         raise MeshError("empty mesh: no vertices")
@@ -85,34 +86,76 @@ def _validate(v: np.ndarray, f: np.ndarray, allow_degenerate: bool) -> Topology:
                         f"{hint} (faces {_listify(big)})")
     rep = np.flatnonzero((f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0]))
     if rep.size:
-        raise MeshError(f"face {rep[0]} repeats a vertex {f[rep[0]].tolist()} (degenerate faces {_listify(rep)})")
-    key = np.sort(f, axis=1)
-    _, first, counts = np.unique(key, axis=0, return_index=True, return_counts=True)
-    if counts.max() > 1:
-        d = first[np.argmax(counts > 1)]
-        same = np.flatnonzero((key == key[d]).all(axis=1))
-        raise MeshError(f"duplicate faces: faces {same.tolist()} use the same vertices {key[d].tolist()}")
-    try:
-        topo = Topology.from_faces(f, n)
-    except ValueError as err:
-        raise MeshError(str(err) + "; non-manifold meshes are not supported (split the edge or remove faces)") from None
-    # geometric degeneracy (float64, on the host)
-    p = v.astype(np.float64)[f]
+        raise MeshError(f"face {rep[0]} repeats a vertex {f[rep[0]].tolist()} (degenerate faces {_listify(rep)}); "
+                        "jaxspectral.repair_mesh((vertices, faces)) drops such faces")
+
+
+def degenerate_faces(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Faces of (near) zero area: area <= ``DEGENERATE_RTOL`` x longest squared edge, in float64; int (d,)."""
+    p = np.asarray(v, dtype=np.float64)[f]
     dbl = np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1)
     l2max = np.max(np.sum((p[:, [1, 2, 0]] - p[:, [2, 0, 1]]) ** 2, axis=-1), axis=1)
-    degen = np.flatnonzero(0.5 * dbl <= DEGENERATE_RTOL * l2max)
+    return np.flatnonzero(0.5 * dbl <= DEGENERATE_RTOL * l2max)
+
+
+def _report(msg: str, behaviour: str, strict: bool, strict_remedy: str) -> None:
+    if strict:
+        raise MeshError(f"{msg}; {strict_remedy}")
+    warnings.warn(f"{msg}; {behaviour}", MeshWarning, stacklevel=4)
+
+
+_REPAIR = "jaxspectral.repair_mesh(mesh"
+
+
+def _validate(v: np.ndarray, f: np.ndarray, strict: bool, allow_degenerate: bool | None) -> Topology:
+    _check_indices(v, f)
+    topo = Topology.from_faces(f, v.shape[0])
+    dup = topo.duplicate_faces
+    if dup.size:
+        key = np.sort(f, axis=1)
+        d = int(dup[0])
+        same = np.flatnonzero((key == key[d]).all(axis=1))
+        _report(
+            f"duplicate faces: faces {same.tolist()} use the same vertices {key[d].tolist()} ({dup.size} duplicate "
+            f"face(s) in all: {_listify(dup)})",
+            "every copy contributes to the operators (stiffness and mass count a face twice, as libigl's cotmatrix "
+            f"and massmatrix do); {_REPAIR}) drops them",
+            strict, f"strict=True rejects them; {_REPAIR}) drops them",
+        )
+    nme = topo.nonmanifold_edges
+    if nme.size:
+        _report(
+            f"{nme.size} non-manifold edge(s) (more than two faces): {topo._describe_edge(int(nme[0]))} (edge "
+            f"indices {_listify(nme)})",
+            "every incident face contributes to the cotangent stiffness and mass (== -igl.cotmatrix); features "
+            "that need a manifold (boundary loops, orientation operators, heat geodesics) raise; "
+            f"{_REPAIR}, split_nonmanifold=True) splits them",
+            strict, f"strict=True rejects non-manifold meshes; {_REPAIR}, split_nonmanifold=True) splits them",
+        )
+    nmv = topo.nonmanifold_vertices
+    if nmv.size:
+        _report(
+            f"{nmv.size} non-manifold vertex(es) (fans of faces touching only at the vertex): vertex {nmv[0]} "
+            f"joins {topo._fans_per_vertex[nmv[0]]} fans (vertices {_listify(nmv)})",
+            "the operators are those of the faces as given (the fans share the vertex's value); boundary loops "
+            f"through it are not defined; {_REPAIR}, split_nonmanifold=True) gives each fan its own vertex",
+            strict, f"strict=True rejects non-manifold meshes; {_REPAIR}, split_nonmanifold=True) splits them",
+        )
+    degen = degenerate_faces(v, f)
     if degen.size:
         msg = (f"{degen.size} zero-area (degenerate) face(s): face {degen[0]} with vertices {f[degen[0]].tolist()} "
                f"(faces {_listify(degen)})")
-        if not allow_degenerate:
-            raise MeshError(msg + "; remove them, or pass allow_degenerate=True to give them zero cotangent "
-                            "weights and zero area")
-        warnings.warn(msg + "; they get zero cotangent weights and zero area", MeshWarning, stacklevel=3)
+        reject = (strict and allow_degenerate is None) or allow_degenerate is False
+        _report(
+            msg, f"they get zero cotangent weights and zero area; {_REPAIR}) drops them",
+            reject, "remove them (jaxspectral.repair_mesh drops them), or pass allow_degenerate=True to give them "
+            "zero cotangent weights and zero area",
+        )
     unref = np.flatnonzero(~topo.referenced)
     if unref.size:
         warnings.warn(
             f"{unref.size} unreferenced vertex(es) {_listify(unref)}: they have zero mass, so the mass matrix is "
-            "singular; call mesh.remove_unreferenced() before spectral computations",
+            "singular; call mesh.remove_unreferenced() (or jaxspectral.repair_mesh) before spectral computations",
             MeshWarning,
             stacklevel=3,
         )
@@ -130,22 +173,40 @@ class Mesh:
         ``jax_enable_x64``). This is the only pytree leaf.
     faces : array_like, int, shape (m, 3)
         0-based triangle vertex indices. Orientation is kept (it defines normals; operators do not depend on it).
-    allow_degenerate : bool
-        Zero-area faces raise :class:`MeshError` unless this is True; then a :class:`MeshWarning` names them and
-        operators give them zero cotangent weights and zero area.
+    strict : bool
+        Reject (raise :class:`MeshError` for) duplicate faces, non-manifold edges and vertices, and zero-area
+        faces instead of warning. Default False: every mesh libigl's ``cotmatrix`` takes is accepted.
+    allow_degenerate : bool or None
+        Zero-area faces: None (default) accepts them with a warning unless ``strict``; True accepts them even
+        with ``strict``; False rejects them. Accepted ones get zero cotangent weights and zero area.
     dtype : {None, "float32", "float64"}
         Cast vertices to this dtype.
 
     Raises
     ------
     MeshError
-        Empty mesh; non-triangular faces; negative or out-of-range indices; NaN/inf coordinates; a face repeating
-        a vertex; duplicate faces; non-manifold edges (more than two faces); zero-area faces (see above).
+        Always: empty mesh; non-triangular faces; negative or out-of-range indices; NaN/inf coordinates; a face
+        repeating a vertex (:func:`~jaxspectral.repair_mesh` takes ``(vertices, faces)`` and drops such faces).
+        With ``strict``: the defects below.
 
     Warns
     -----
     MeshWarning
-        Unreferenced vertices (their mass is zero; use :meth:`remove_unreferenced`).
+        Once per kind of defect, with its count and the first faces, edges or vertices:
+
+        - duplicate faces (same three vertices): every copy contributes, so stiffness and mass count the face
+          twice, as libigl's ``cotmatrix``/``massmatrix`` do;
+        - non-manifold edges (more than two faces): every incident face contributes (the stiffness equals
+          ``-igl.cotmatrix``); :attr:`boundary_loops`, :func:`~jaxspectral.orientation_operators` and heat
+          geodesics raise :class:`MeshError` naming the edge;
+        - non-manifold vertices (fans touching at a vertex): operators as given; boundary loops through them
+          raise;
+        - zero-area faces (area <= 1e-10 x longest squared edge): zero cotangent weights and zero area, never
+          NaN or inf (libigl gives inf/NaN there);
+        - unreferenced vertices: zero mass, so the mass is singular (use :meth:`remove_unreferenced`).
+
+        Several components and boundaries are normal (no warning). :func:`~jaxspectral.repair_mesh` removes
+        these defects and returns the vertex index maps.
 
     Notes
     -----
@@ -157,7 +218,15 @@ class Mesh:
 
     __slots__ = ("vertices", "topology")
 
-    def __init__(self, vertices: Any, faces: Any, *, allow_degenerate: bool = False, dtype: Any = None):
+    def __init__(
+        self,
+        vertices: Any,
+        faces: Any,
+        *,
+        strict: bool = False,
+        allow_degenerate: bool | None = None,
+        dtype: Any = None,
+    ):
         if isinstance(vertices, jax.core.Tracer):
             raise MeshError("Mesh(...) validates concrete vertices; inside jit/grad use mesh.replace(vertices=v)")
         v = np.asarray(vertices)
@@ -167,7 +236,7 @@ class Mesh:
             raise MeshError(f"vertices must be numeric; got dtype {v.dtype}")
         dt = _float_dtype(v, dtype)
         f = _as_faces(faces)
-        topo = _validate(v, f, allow_degenerate)
+        topo = _validate(v, f, strict, allow_degenerate)
         object.__setattr__(self, "vertices", jnp.asarray(v, dtype=dt))
         object.__setattr__(self, "topology", topo)
 
@@ -263,9 +332,15 @@ class Mesh:
         v = self.vertices[np.flatnonzero(self.topology.referenced)]
         return jnp.stack([v.min(axis=0), v.max(axis=0)])
 
+    @property
+    def is_manifold(self) -> bool:
+        """No non-manifold edge or vertex (see :class:`~jaxspectral.Topology`); duplicate faces make their edges
+        non-manifold."""
+        return self.topology.is_manifold
+
     # -- host-side editing --------------------------------------------------------------------------------------
     def remove_unreferenced(self) -> tuple[Mesh, np.ndarray]:
-        """Drop vertices used by no face.
+        """Drop vertices used by no face (other defects are kept and not reported again).
 
         Returns
         -------
@@ -277,4 +352,6 @@ class Mesh:
         kept = np.flatnonzero(self.topology.referenced)
         remap = -np.ones(self.n_vertices, dtype=np.int64)
         remap[kept] = np.arange(kept.size)
-        return Mesh(np.asarray(self.vertices)[kept], remap[self.faces], allow_degenerate=True), kept
+        with warnings.catch_warnings():  # the caller was told about the other defects when this mesh was built
+            warnings.simplefilter("ignore", MeshWarning)
+            return Mesh(np.asarray(self.vertices)[kept], remap[self.faces], allow_degenerate=True), kept

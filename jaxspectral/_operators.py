@@ -11,15 +11,19 @@ edge ``ij`` and ``C_ii = -sum_j C_ij``, so ``C == -igl.cotmatrix`` and ``C phi =
 Dirichlet condition (``phi = 0`` on the boundary): :func:`dirichlet_laplacian` restricts both matrices to the
 interior vertices, ``C_II phi_I = lambda M_II phi_I`` (positive definite: no zero eigenvalue), with a static
 interior index from the topology; :func:`lift_interior` puts interior values back on all vertices (zeros on the
-boundary) and :func:`dirichlet_spectrum` does both around :func:`jaxspectral.eigsh`. The interior entries depend
-on the boundary positions (cotangents of the faces touching the boundary), and gradients reach them.
+boundary) and :func:`jaxspectral.dirichlet_spectrum` (eigen layer, ``_spectra.py``) does both around
+:func:`jaxspectral.eigsh`. The interior entries depend on the boundary positions (cotangents of the faces
+touching the boundary), and gradients reach them.
+
+This module is the operator layer: it imports nothing from the eigensolvers (``_eigsh``, ``_spectra``), which
+import it.
 """
 
 from __future__ import annotations
 
 from functools import partial
 from types import ModuleType
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -40,9 +44,6 @@ from ._mesh import Mesh
 from ._sparse import SparsityPattern, SymmetricSparse
 from ._topology import Topology
 
-if TYPE_CHECKING:
-    from ._eigsh import Method
-
 __all__ = [
     "MassType",
     "edge_pattern",
@@ -59,7 +60,6 @@ __all__ = [
     "interior_vertices",
     "dirichlet_laplacian",
     "lift_interior",
-    "dirichlet_spectrum",
 ]
 
 MassType = Literal["lumped", "voronoi", "fem"]
@@ -208,7 +208,10 @@ def laplacian(mesh: Mesh, mass: MassType = "lumped") -> tuple[SymmetricSparse, S
     -----
     Pairs as ``stiffness @ phi = lambda * mass @ phi`` with ``lambda >= 0``; boundaries get the natural
     (Neumann) condition. One compilation per topology and mass type; the squared edge lengths are computed
-    once for both matrices. Faces of (near) zero area get zero cotangents.
+    once for both matrices. Faces of (near) zero area get zero cotangents and zero area (never NaN or inf).
+    Any triangle mesh works: every face contributes to its three edges and corners, so on non-manifold edges
+    (three or more faces) and duplicated faces (counted once per copy) ``stiffness == -igl.cotmatrix`` and the
+    mass equals ``igl.massmatrix`` as well.
 
     Examples
     --------
@@ -331,7 +334,9 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 def boundary_vertices(topology: Topology) -> Int[np.ndarray, " b"]:
     """Vertices on boundary edges (edges with one incident face), ascending, int32 (b,); empty for a closed mesh.
 
-    Cached per topology. Every vertex of every boundary loop is listed once (also where loops touch).
+    Cached per topology. Every vertex of every boundary loop is listed once (also where loops touch). Defined on
+    any mesh (non-manifold edges have three or more faces, so they are not boundary edges), unlike
+    ``mesh.boundary_loops``.
     """
     cache = topology.__dict__
     if "_boundary_vertices" not in cache:
@@ -381,6 +386,10 @@ def dirichlet_laplacian(
     The eigenproblem ``C_II phi_I = lambda M_II phi_I`` is the linear-FEM discretisation of
     ``-Delta phi = lambda phi`` with ``phi = 0`` on the boundary (the boundary values are fixed at zero, so their
     rows and columns drop out). ``C_II`` is positive definite on a connected mesh with boundary.
+
+    On a non-manifold mesh this is the same linear-FEM problem on the faces as given (the operators of
+    :func:`laplacian`, boundary = edges with one face); it equals restricting ``-igl.cotmatrix`` and
+    ``igl.massmatrix`` to the interior vertices.
 
     Parameters
     ----------
@@ -441,45 +450,3 @@ def lift_interior(values: Float[Array, "q ..."], interior: Int[np.ndarray, " q"]
     if values.shape[0] != interior.shape[0]:
         raise ValueError(f"values have {values.shape[0]} rows but interior has {interior.shape[0]} vertices")
     return jnp.zeros((n_vertices, *values.shape[1:]), values.dtype).at[interior].set(values)
-
-
-def dirichlet_spectrum(
-    mesh: Mesh, k: int, mass: MassType = "lumped", method: Method = "auto", *, lift: bool = True, **kwargs: Any
-) -> tuple[Float[Array, " k"], Float[Array, "n k"]]:
-    r"""The ``k`` smallest Dirichlet eigenpairs (``phi = 0`` on the boundary): :func:`dirichlet_laplacian`, then
-    :func:`jaxspectral.eigsh`, then :func:`lift_interior`.
-
-    Parameters
-    ----------
-    mesh : Mesh
-        A mesh with boundary (differentiable with respect to ``mesh.vertices``, boundary vertices included).
-    k : int
-        Number of pairs, ``1 <= k < q`` (interior vertices). There is no zero eigenvalue: ``evals[0] > 0``.
-    mass, method
-        As :func:`jaxspectral.spectrum`; ``method="auto"`` decides on the interior size ``q``.
-    lift : bool
-        Return eigenvectors on all ``n`` vertices (zeros on the boundary and unreferenced vertices); else on the
-        ``q`` interior vertices, ordered as :func:`interior_vertices`.
-    **kwargs
-        Passed to :func:`jaxspectral.eigsh` (``vjp``, ``tol``, ``return_info``, ...).
-
-    Returns
-    -------
-    evals : (k,) ascending. evecs : (n, k) (``lift=True``) or (q, k); ``evecs.T @ M @ evecs == I`` for the
-    full lumped/voronoi mass ``M`` (for the restricted one in every case). With ``return_info=True`` the
-    :class:`~jaxspectral.EigshInfo` follows.
-
-    Examples
-    --------
-    >>> import jaxspectral as js
-    >>> evals, evecs = js.dirichlet_spectrum(js.shapes.square(16), 3, method="dense")
-    >>> [round(float(x) / 9.8696, 2) for x in evals]  # unit square: pi^2 (a^2 + b^2), a, b >= 1
-    [1.99, 4.95, 4.95]
-    """
-    from ._eigsh import eigsh  # _eigsh imports this module
-
-    C, M, interior = dirichlet_laplacian(mesh, mass=mass)
-    out = eigsh(C, M, k, method, **kwargs)
-    if not lift:
-        return out
-    return (out[0], lift_interior(out[1], interior, mesh.n_vertices), *out[2:])

@@ -12,17 +12,24 @@ Building blocks (pure JAX functions, differentiable, float32/float64):
   surface), :func:`area_change`, :func:`flip_barrier` (signed area relative to the initial mesh: penalises faces
   about to flip or collapse) and :func:`quality_barrier` (triangle aspect ratio, against slivers);
 - :func:`mesh_quality` (host check: flipped and degenerate faces);
-- :func:`adam_init` / :func:`adam_update`: a small Adam;
-- drivers: :func:`optimize_shape` (any loss of positions and eigenpairs) and :func:`isospectralize` (the preset).
+- :func:`decay_schedule` (the regularisers' cosine decay, an optax schedule); :func:`adam_init` /
+  :func:`adam_update` / :func:`cosine_decay` are deprecated aliases (optax);
+- :class:`ShapeOptimizer`: a pure ``init`` / ``step`` pair over a :class:`ShapeState` pytree (parameters, optax
+  state, LOBPCG warm-start block, preconditioner and large-steps factor handles) for a user's own loop under
+  ``jit``;
+- drivers: :func:`optimize_shape` (any loss of positions and eigenpairs; a thin loop over the jitted step with
+  progress, callbacks, stopping rules, preconditioner refreshes and flip rejection) and :func:`isospectralize`
+  (the preset).
 
-Optimiser. Adam, hand-rolled (about 15 lines): Cosmo et al. use Adam, and the problem wants exactly its
-properties -- per-coordinate step normalisation (the spectral gradient spans orders of magnitude between vertices),
-robustness to the noisy, non-smooth objective (eigenvalue crossings), a fixed cost per step, and nothing but the
-current gradient. optax (the usual home of Adam) is not a dependency; optimistix's and jaxopt's minimisers (BFGS,
-nonlinear CG, LBFGS) own the iteration loop and do line searches, so they cannot carry the eigensolver's warm start
-and preconditioner from step to step, change regulariser weights on a schedule, report progress or stop early
-without re-implementing their loops, and their line searches need several eigensolves per step; their Adam is
-optax's. A pure ``(grads, state) -> (updates, state)`` function composes with ``jit`` and keeps one compilation.
+Optimiser. Any optax ``GradientTransformation`` (``optimizer=``); the default is ``optax.adam(lr)``, the
+hand-written Adam it replaces to round-off (on round_cuber 1k, 100 steps: final vertices equal to 1.2e-9, final
+eigenvalue errors to 1e-11). Cosmo et al. use Adam, and the problem wants its properties -- per-coordinate step
+normalisation (the spectral gradient spans orders of magnitude between vertices), robustness to the noisy,
+non-smooth objective (eigenvalue crossings), a fixed cost per step, and nothing but the current gradient.
+optimistix's and jaxopt's minimisers (BFGS, nonlinear CG, LBFGS) own the iteration loop and do line searches, so
+they cannot carry the eigensolver's warm start and preconditioner from step to step. With
+``parameterization="large_steps"`` the optimiser moves the differential coordinates ``u = (I + lambda L) x`` of
+Nicolet et al. 2021 (:mod:`jaxspectral._largesteps`), default :func:`jaxspectral.uniform_adam`.
 
 Eigensolver. Each step solves for the ``k + 1`` smallest pairs (the zero eigenvalue included; ``k`` pairs under
 the Dirichlet condition, which has none) with :func:`jaxspectral.eigsh`. ``method="lobpcg"`` (``"auto"`` on
@@ -47,20 +54,25 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from jaxtyping import Array, Float
 
 from ._descriptors import hks, wks
 from ._eigsh import eigsh
 from ._geometry import _face_cross, squared_edge_lengths
+from ._largesteps import DifferentialSystem, from_differential, to_differential, uniform_adam
 from ._lobpcg import block_size
 from ._mesh import Mesh
 from ._operators import _dirichlet_index, laplacian, lift_interior
+from ._precond import FactorizedPreconditioner
+from ._progress import progress_bar
 from ._sparse import SymmetricSparse
 
 __all__ = [
@@ -68,6 +80,7 @@ __all__ = [
     "adam_init",
     "adam_update",
     "cosine_decay",
+    "decay_schedule",
     "eigenvalue_loss",
     "eigenvalue_error",
     "hks_loss",
@@ -85,16 +98,19 @@ __all__ = [
     "IsoWeights",
     "OptimizeHistory",
     "OptimizeResult",
+    "ShapeOptimizer",
+    "ShapeState",
+    "StepInfo",
     "optimize_shape",
     "isospectralize",
 ]
 
 
-# -- Adam --------------------------------------------------------------------------------------------------------
+# -- optimiser and schedule ----------------------------------------------------------------------------------------
 
 
 class AdamState(NamedTuple):
-    """Adam moments (pytrees like the parameters) and the step count."""
+    """State of the deprecated :func:`adam_init` / :func:`adam_update` (use ``optax.adam``)."""
 
     count: Array
     mu: Any
@@ -102,30 +118,49 @@ class AdamState(NamedTuple):
 
 
 def adam_init(params: Any) -> AdamState:
-    """Zero moments for ``params`` (any pytree of arrays)."""
-    zeros = jax.tree_util.tree_map(jnp.zeros_like, params)
-    return AdamState(jnp.zeros((), jnp.int32), zeros, zeros)
+    """Deprecated: use ``optax.adam(lr).init(params)``. Zero moments for ``params`` (any pytree of arrays)."""
+    warnings.warn("jaxspectral.adam_init is deprecated; use optax.adam(lr).init(params)", DeprecationWarning,
+                  stacklevel=2)
+    state = optax.scale_by_adam().init(params)
+    return AdamState(state.count, state.mu, state.nu)
 
 
 def adam_update(grads: Any, state: AdamState, lr: float | Array, b1: float = 0.9, b2: float = 0.999,
                 eps: float = 1e-8) -> tuple[Any, AdamState]:
-    """One Adam step (Kingma & Ba 2015): returns the *updates* (to add to the parameters) and the new state."""
-    count = state.count + 1
-    mu = jax.tree_util.tree_map(lambda m, g: b1 * m + (1 - b1) * g, state.mu, grads)
-    nu = jax.tree_util.tree_map(lambda v, g: b2 * v + (1 - b2) * g * g, state.nu, grads)
-    c1 = 1 - b1 ** count.astype(jnp.result_type(float))
-    c2 = 1 - b2 ** count.astype(jnp.result_type(float))
-    # in the parameters' dtype: the float64 bias corrections (x64 mode) must not promote float32 parameters
-    upd = jax.tree_util.tree_map(lambda m, v: (-lr * (m / c1) / (jnp.sqrt(v / c2) + eps)).astype(m.dtype), mu, nu)
-    return upd, AdamState(count, mu, nu)
+    """Deprecated: use ``optax.adam(lr).update``. One Adam step: the *updates* (to add) and the new state."""
+    warnings.warn("jaxspectral.adam_update is deprecated; use optax.adam(lr).update(grads, state)",
+                  DeprecationWarning, stacklevel=2)
+    upd, new = optax.scale_by_adam(b1, b2, eps).update(grads, optax.ScaleByAdamState(state.count, state.mu,
+                                                                                     state.nu))
+    upd = jax.tree_util.tree_map(lambda u: (-lr * u).astype(u.dtype), upd)
+    return upd, AdamState(new.count, new.mu, new.nu)
+
+
+def decay_schedule(steps: int, target: float = 0.05) -> optax.Schedule:
+    """Regulariser weight schedule of Cosmo et al. as an optax schedule: from 1 down to ``target`` along half a
+    cosine over the first ``steps / 2`` steps, then constant at ``target``
+    (``optax.cosine_decay_schedule(1, steps / 2, target)``).
+
+    Parameters
+    ----------
+    steps : int
+        Length of the run (the decay spans its first half).
+    target : float
+        Final value.
+
+    Returns
+    -------
+    optax.Schedule
+        ``step -> factor`` (float, shape ()), jittable.
+    """
+    return optax.cosine_decay_schedule(1.0, max(steps / 2.0, 1.0), target)
 
 
 def cosine_decay(step: int | Array, steps: int, target: float = 0.05) -> Array:
-    """Regulariser weight schedule of Cosmo et al.: from 1 down to ``target`` along half a cosine over the first
-    ``steps / 2`` steps, then constant at ``target``."""
-    half = max(steps / 2.0, 1.0)
-    c = 0.5 * (1.0 + jnp.cos(jnp.pi * jnp.minimum(jnp.asarray(step, float), half) / half))
-    return (1.0 - target) * c + target
+    """Deprecated: use :func:`decay_schedule` (``decay_schedule(steps, target)(step)``)."""
+    warnings.warn("jaxspectral.cosine_decay is deprecated; use jaxspectral.decay_schedule(steps, target)(step)",
+                  DeprecationWarning, stacklevel=2)
+    return decay_schedule(steps, target)(jnp.asarray(step, float))
 
 
 # -- spectral losses -----------------------------------------------------------------------------------------------
@@ -321,7 +356,9 @@ class OptimizeHistory(NamedTuple):
 
     ``loss``: total objective; ``metrics``: dict of per-term arrays (e.g. ``"spectral"``, ``"eig_error"``,
     regulariser values, ``"decay"``); ``solver_iterations``: eigensolver iterations (LOBPCG; 0 dense, -1 ARPACK);
-    ``converged``: all pairs converged; ``time``: wall seconds per step (host view, incl. preconditioner builds).
+    ``converged``: all pairs converged; ``time``: wall seconds per step (host view, incl. preconditioner builds);
+    ``mesh_quality``: ``{"min_quality", "n_flipped", "n_degenerate"}`` of the mesh each step was evaluated at (as
+    :func:`mesh_quality`, flips relative to the initial mesh; computed inside the step, in the vertices' dtype).
     """
 
     step: np.ndarray
@@ -330,6 +367,7 @@ class OptimizeHistory(NamedTuple):
     solver_iterations: np.ndarray
     converged: np.ndarray
     time: np.ndarray
+    mesh_quality: dict[str, np.ndarray] | None = None
 
 
 class OptimizeResult(NamedTuple):
@@ -354,6 +392,7 @@ AUTO_LOBPCG_N = 10**9
 
 LossFn = Callable[..., tuple[Array, dict[str, Array]]]
 _BOUNDARIES = ("neumann", "dirichlet")
+_PARAMETERIZATIONS = ("vertices", "large_steps")
 
 
 def _check_boundary(boundary: str, mesh: Mesh) -> np.ndarray | None:
@@ -363,6 +402,267 @@ def _check_boundary(boundary: str, mesh: Mesh) -> np.ndarray | None:
     return _dirichlet_index(mesh.topology) if boundary == "dirichlet" else None
 
 
+class ShapeState(NamedTuple):
+    """State of a :class:`ShapeOptimizer` (a pytree: pass it through ``jit``).
+
+    Attributes
+    ----------
+    params : Array, shape (n, 3)
+        What the optimiser moves: the vertex positions (``parameterization="vertices"``) or the differential
+        coordinates ``u = A x`` (``"large_steps"``); :meth:`ShapeOptimizer.vertices` maps them to positions.
+    opt_state : optax.OptState
+        State of the optax transformation.
+    block : Array, shape (n_unknowns, b), or None
+        LOBPCG warm start (the previous step's whole block); None for the other eigensolvers.
+    precond : FactorizedPreconditioner or None
+        LOBPCG preconditioner (host factor of ``C + s M``; its handle is a traced leaf), refreshed on the host by
+        :meth:`ShapeOptimizer.refresh`.
+    system : DifferentialSystem or None
+        Large steps: ``A = I + lambda L`` and its host factor (handle traced).
+    count : Array, int32, shape ()
+        Steps taken.
+    """
+
+    params: Array
+    opt_state: Any
+    block: Array | None
+    precond: Any
+    system: Any
+    count: Array
+
+
+class StepInfo(NamedTuple):
+    """What :meth:`ShapeOptimizer.step` reports about the point it evaluated (arrays, shape () unless said).
+
+    ``loss``; ``metrics`` (the loss function's dict); ``evals`` (the eigenvalues, ``(k + 1,)`` or ``(k,)``;
+    ``(0,)`` without eigensolve); ``iterations`` (LOBPCG; 0 dense, -1 ARPACK); ``converged``; ``min_quality``,
+    ``n_flipped``, ``n_degenerate`` (as :func:`mesh_quality`, flips relative to the initial mesh) of the evaluated
+    point, and ``n_flipped_next`` of the point the step moves to (for flip rejection)."""
+
+    loss: Array
+    metrics: dict[str, Array]
+    evals: Array
+    iterations: Array
+    converged: Array
+    min_quality: Array
+    n_flipped: Array
+    n_degenerate: Array
+    n_flipped_next: Array
+
+
+def _quality_stats(v: Array, faces: Array, cross0: Array, degenerate_quality: float = 1e-3
+                   ) -> tuple[Array, Array, Array]:
+    x = _face_cross(v, faces)
+    area2 = jnp.sum(x * x, axis=1)
+    l2 = squared_edge_lengths(v, faces)
+    q = 2.0 * math.sqrt(3.0) * jnp.sqrt(area2) / jnp.maximum(jnp.sum(l2, axis=1), jnp.finfo(v.dtype).tiny)
+    degenerate = (q < degenerate_quality) | (0.5 * jnp.sqrt(area2) <= 1e-10 * jnp.max(l2, axis=1))
+    flipped = jnp.sum(x * cross0, axis=1) <= 0
+    return jnp.min(q), jnp.sum(flipped).astype(jnp.int32), jnp.sum(degenerate).astype(jnp.int32)
+
+
+class ShapeOptimizer:
+    r"""Gradient-based optimisation of a mesh's vertex positions through the eigensolver, as a pure ``init`` /
+    ``step`` pair for a user's own loop (:func:`optimize_shape` is such a loop).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        Initial shape; its topology is kept.
+    loss_fn : callable
+        ``loss_fn(vertices, evals, evecs, decay) -> (loss, metrics)`` (see :func:`optimize_shape`). Pure JAX.
+    k : int, optional
+        Non-zero eigenvalues wanted (``k + 1`` pairs solved, ``k`` with Dirichlet); None: no eigensolve.
+    optimizer : optax.GradientTransformation, optional
+        Any optax transformation (chains, schedules, clipping, Lion, ...). Default ``optax.adam(lr)``
+        (with ``parameterization="large_steps"``: :func:`jaxspectral.uniform_adam` ``(lr)``, largesteps'
+        choice), after ``optax.clip(grad_clip)`` when ``grad_clip`` is given.
+    lr : float
+        Learning rate of the default optimiser (unused when ``optimizer`` is given).
+    parameterization : {"vertices", "large_steps"}
+        Optimise the positions, or the differential coordinates ``u = (I + lambda L) x`` of Nicolet et al. 2021
+        (:mod:`jaxspectral._largesteps`): each step is then smoothed by ``(I + lambda L)^{-2}``, which keeps
+        triangles well shaped; one host solve per evaluation and per gradient.
+    large_steps_lambda : float
+        ``lambda`` of ``I + lambda L``.
+    large_steps_laplacian : {"uniform", "cotangent"}
+        ``L``: combinatorial, or largesteps' cotangent Laplacian of the initial mesh.
+    method, boundary, mass, vjp, guard, eig_tol, maxiter, free, fixed
+        See :func:`optimize_shape`.
+
+    Notes
+    -----
+    ``init()`` (host) builds the state; ``step(state, decay=1.0, scale=1.0)`` is pure and jittable (compile it
+    once: ``step = jax.jit(opt.step)``; the warm start, the preconditioner and large-steps factor handles, the
+    decay and the scale are traced, so nothing recompiles); ``refresh(state)`` (host) refactorises the LOBPCG
+    preconditioner at the current vertices; ``vertices(state)`` gives the positions. ``scale`` multiplies the
+    optimiser's updates (for Adam, a learning-rate factor; used by the flip rejection of :func:`optimize_shape`).
+    The free mask applies to the positions: ``vertices = v0 + free * (x(params) - v0)``.
+
+    Examples
+    --------
+    >>> import jax, jax.numpy as jnp, optax
+    >>> import jaxspectral as js
+    >>> mesh = js.shapes.icosphere(1)
+    >>> def loss_fn(v, evals, evecs, decay):  # push lambda_1 towards 3
+    ...     return (evals[1] - 3.0) ** 2, {"lambda_1": evals[1]}
+    >>> opt = js.ShapeOptimizer(mesh, loss_fn, k=3, optimizer=optax.adam(1e-2), method="dense")
+    >>> state, step = opt.init(), jax.jit(opt.step)
+    >>> for _ in range(3):
+    ...     state, info = step(state)
+    >>> opt.vertices(state).shape
+    (42, 3)
+    """
+
+    def __init__(self, mesh: Mesh, loss_fn: LossFn, *, k: int | None = None,
+                 optimizer: optax.GradientTransformation | None = None, lr: float = 1e-3,
+                 parameterization: str = "vertices", large_steps_lambda: float = 10.0,
+                 large_steps_laplacian: str = "uniform", method: str = "auto", boundary: str = "neumann",
+                 mass: str = "lumped", vjp: str = "truncated", guard: int = 10, eig_tol: float | None = None,
+                 maxiter: int = 200, free: Any = None, fixed: Any = None, grad_clip: float | None = None):
+        self.mesh = mesh
+        self.loss_fn = loss_fn
+        v0 = mesh.vertices
+        n = mesh.n_vertices
+        self.dtype = v0.dtype
+        if method not in ("auto", "lobpcg", "shift_invert", "dense"):
+            raise ValueError(f"method must be 'auto', 'lobpcg', 'shift_invert' or 'dense'; got {method!r}")
+        if parameterization not in _PARAMETERIZATIONS:
+            raise ValueError(f"parameterization must be 'vertices' or 'large_steps'; got {parameterization!r}")
+        if large_steps_laplacian not in ("uniform", "cotangent"):
+            raise ValueError(f"large_steps_laplacian must be 'uniform' or 'cotangent'; got {large_steps_laplacian!r}")
+        self.interior = _check_boundary(boundary, mesh)
+        self.n_sol = n if self.interior is None else int(self.interior.size)  # unknowns of the eigenproblem
+        if method == "auto":
+            method = "shift_invert" if (jax.default_backend() == "cpu" and self.n_sol <= AUTO_LOBPCG_N) else "lobpcg"
+        if eig_tol is None and method == "lobpcg":
+            eig_tol = 1e-6 if self.dtype == jnp.float64 else 1e-3
+        self.method, self.mass, self.vjp, self.guard, self.eig_tol, self.maxiter = (method, mass, vjp, guard,
+                                                                                    eig_tol, maxiter)
+        if free is None:
+            planar = bool(np.all(np.asarray(v0)[:, 2] == 0))
+            free = np.ones((n, 3), bool)
+            if planar:
+                free[:, 2] = False
+        free = np.array(free, bool).reshape(n, 3)
+        if fixed is not None:
+            fx = np.asarray(fixed)
+            free[fx if fx.dtype != bool else np.flatnonzero(fx)] = False
+        self.free = jnp.asarray(free, self.dtype)
+        self.k = k
+        self.n_eig = None if k is None else (k + 1 if self.interior is None else k)
+        self.use_lobpcg = method == "lobpcg" and k is not None
+        self.parameterization = parameterization
+        self.large_steps = (large_steps_lambda, large_steps_laplacian)
+        if optimizer is None:
+            optimizer = uniform_adam(lr) if parameterization == "large_steps" else optax.adam(lr)
+        if grad_clip is not None:
+            optimizer = optax.chain(optax.clip(grad_clip), optimizer)
+        self.optimizer = optimizer
+        self._faces = jnp.asarray(mesh.faces)
+        self._cross0 = _face_cross(v0, self._faces)
+        self._keep: list[Any] = []  # host objects whose factors the states refer to
+
+    # -- host --------------------------------------------------------------------------------------------------
+    def _operators(self, v: Array) -> tuple[SymmetricSparse, SymmetricSparse]:
+        C, M = laplacian(self.mesh.replace(vertices=v), mass=self.mass)
+        return (C, M) if self.interior is None else (C.restrict(self.interior), M.restrict(self.interior))
+
+    def cold_block(self) -> Array | None:
+        """The LOBPCG start block of :meth:`init` (fixed random, (n_unknowns, b)); None without LOBPCG."""
+        if not self.use_lobpcg:
+            return None
+        b = block_size(self.n_eig, self.n_sol, self.guard)
+        return jax.random.normal(jax.random.key(0), (self.n_sol, b), self.dtype)
+
+    def init(self, vertices: Any = None) -> ShapeState:
+        """Host: the state at ``vertices`` (default: the mesh's), with fresh optimiser state, the cold LOBPCG
+        block and preconditioner, and the large-steps system of the *initial* mesh (built once per optimiser;
+        its factor is reused by every state)."""
+        v = self.mesh.vertices if vertices is None else jnp.asarray(vertices, self.dtype)
+        system = None
+        if self.parameterization == "large_steps":
+            lam, kind = self.large_steps
+            system = DifferentialSystem.build(self.mesh, lam, laplacian_kind=kind)  # type: ignore[arg-type]
+            self._keep = [system]
+            params = to_differential(v, system)
+        else:
+            params = v
+        precond = None
+        if self.use_lobpcg:
+            precond = FactorizedPreconditioner.build(*self._operators(v))
+            self._keep.append(precond)
+        return ShapeState(params, self.optimizer.init(params), self.cold_block(), precond, system,
+                          jnp.zeros((), jnp.int32))
+
+    def refresh(self, state: ShapeState) -> ShapeState:
+        """Host: refactorise the LOBPCG preconditioner ``C + s M`` at the current vertices (no-op without
+        LOBPCG). A new handle, same structure: the jitted step does not recompile."""
+        if not self.use_lobpcg:
+            return state
+        precond = FactorizedPreconditioner.build(*self._operators(self.vertices(state)))
+        self._keep = [o for o in self._keep if not isinstance(o, FactorizedPreconditioner)] + [precond]
+        return state._replace(precond=precond)
+
+    # -- pure ----------------------------------------------------------------------------------------------------
+    def _positions(self, params: Array, system: Any) -> Array:
+        if system is None:
+            return params
+        v0 = self.mesh.vertices
+        return v0 + self.free * (from_differential(params, system) - v0)
+
+    def vertices(self, state: ShapeState) -> Array:
+        """Vertex positions (n, 3) of ``state`` (a solve with large steps)."""
+        return self._positions(state.params, state.system)
+
+    def _objective(self, params, block, precond, system, decay):
+        v = self._positions(params, system)
+        if self.n_eig is None:
+            loss, metrics = self.loss_fn(v, None, None, decay)
+            return loss, (metrics, block, jnp.asarray(0), jnp.asarray(True), jnp.zeros(0, self.dtype), v)
+        C, M = self._operators(v)
+        kw: dict[str, Any] = dict(vjp=self.vjp, return_info=True, throw=False, tol=self.eig_tol)
+        if self.use_lobpcg:
+            kw.update(x0=block, preconditioner=precond, guard=self.guard, maxiter=self.maxiter)
+        evals, evecs, info = eigsh(C, M, self.n_eig, self.method, **kw)
+        # the whole final block (guard columns included) on the unknowns (interior for Dirichlet)
+        new_block = info.block if self.use_lobpcg else block
+        if self.interior is not None:
+            evecs = lift_interior(evecs, self.interior, self.mesh.n_vertices)
+        loss, metrics = self.loss_fn(v, evals, evecs, decay)
+        return loss, (metrics, new_block, info.iterations, jnp.all(info.converged), jax.lax.stop_gradient(evals), v)
+
+    def step(self, state: ShapeState, decay: float | Array = 1.0, scale: float | Array = 1.0
+             ) -> tuple[ShapeState, StepInfo]:
+        """One step: loss and gradient at ``state`` (one eigensolve, one backward pass), the optimiser's update
+        (times ``scale``). Pure: jit it once (``decay`` and ``scale`` may be traced).
+
+        Returns
+        -------
+        state : ShapeState
+            The moved state (its ``block`` is the evaluated point's final LOBPCG block).
+        info : StepInfo
+            Loss, metrics, eigenvalues, solver statistics and mesh quality of the evaluated point.
+        """
+        decay = jnp.asarray(decay, self.dtype)
+        grad_fn = jax.value_and_grad(self._objective, has_aux=True)
+        (loss, (metrics, new_block, iters, conv, evals, v)), g = grad_fn(state.params, state.block, state.precond,
+                                                                         state.system, decay)
+        vertex_params = state.system is None
+        if vertex_params:
+            g = g * self.free
+        upd, opt_state = self.optimizer.update(g, state.opt_state, state.params)
+        upd = upd * jnp.asarray(scale, self.dtype)
+        if vertex_params:
+            upd = upd * self.free
+        params = optax.apply_updates(state.params, upd)
+        q_min, n_flip, n_deg = _quality_stats(v, self._faces, self._cross0)
+        v_next = jax.lax.stop_gradient(self._positions(params, state.system))
+        n_flip_next = _quality_stats(v_next, self._faces, self._cross0)[1]
+        new = ShapeState(params, opt_state, new_block, state.precond, state.system, state.count + 1)
+        return new, StepInfo(loss, metrics, evals, iters, conv, q_min, n_flip, n_deg, n_flip_next)
+
+
 def optimize_shape(
     mesh: Mesh,
     loss_fn: LossFn,
@@ -370,6 +670,10 @@ def optimize_shape(
     *,
     k: int | None = None,
     lr: float = 1e-3,
+    optimizer: optax.GradientTransformation | None = None,
+    parameterization: str = "vertices",
+    large_steps_lambda: float = 10.0,
+    large_steps_laplacian: str = "uniform",
     method: str = "auto",
     boundary: str = "neumann",
     mass: str = "lumped",
@@ -389,8 +693,11 @@ def optimize_shape(
     patience: int | None = None,
     verbose: bool | int = False,
     callback: Callable[[int, dict[str, float]], bool | None] | None = None,
+    progress: bool | str | None = "auto",
+    progress_desc: str = "optimize_shape",
 ) -> OptimizeResult:
-    r"""Minimise ``loss_fn`` over the vertex positions with Adam, through the eigensolver.
+    r"""Minimise ``loss_fn`` over the vertex positions with an optax optimiser (default Adam), through the
+    eigensolver: a loop over :class:`ShapeOptimizer`'s jitted ``step``.
 
     Parameters
     ----------
@@ -400,14 +707,23 @@ def optimize_shape(
         ``loss_fn(vertices, evals, evecs, decay) -> (loss, metrics)``: ``evals (k + 1,)``/``evecs (n, k + 1)``
         are the current smallest eigenpairs, zero eigenvalue first (Dirichlet: ``(k,)``/``(n, k)``, zeros on the
         boundary rows; ``None`` when ``k is None``), ``decay`` the scheduled regulariser factor
-        (:func:`cosine_decay`), ``metrics`` a dict of scalars recorded in the history. Pure JAX.
+        (:func:`decay_schedule`), ``metrics`` a dict of scalars recorded in the history. Pure JAX.
     steps : int
         Maximum number of steps (also sets the decay schedule).
     k : int, optional
         Number of non-zero eigenvalues wanted; ``k + 1`` pairs are solved each step (``k`` with Dirichlet).
         ``None``: no eigensolve (the loss computes whatever it needs, e.g. the dense baseline).
     lr : float
-        Adam step size (in the units of the coordinates).
+        Step size of the default optimiser (Adam: in the units of the coordinates).
+    optimizer : optax.GradientTransformation, optional
+        Any optax transformation, e.g. ``optax.chain(optax.clip_by_global_norm(1.0), optax.lion(1e-4))``;
+        default ``optax.adam(lr)`` (``uniform_adam(lr)`` with large steps). Its updates are added to the
+        parameters (positions or differential coordinates).
+    parameterization : {"vertices", "large_steps"}
+        What the optimiser moves; ``"large_steps"``: the differential coordinates ``u = (I + lambda L) x`` of
+        Nicolet et al. 2021 (see :class:`ShapeOptimizer`).
+    large_steps_lambda, large_steps_laplacian
+        ``lambda`` and ``L`` (``"uniform"`` or ``"cotangent"``) of the large-steps parameterisation.
     method : {"auto", "lobpcg", "shift_invert", "dense"}
         Eigensolver (see module docstring); ``"lobpcg"`` warm-starts from the previous eigenvectors;
         ``"auto"``: shift-invert on CPU (up to :data:`AUTO_LOBPCG_N` unknowns: always, by default), LOBPCG on
@@ -431,11 +747,12 @@ def optimize_shape(
     decay_target : float
         Final value of the cosine decay passed to ``loss_fn``.
     grad_clip : float, optional
-        Clip each gradient entry to ``[-grad_clip, grad_clip]`` before Adam (Cosmo et al. clip at 1e-4).
+        Clip each gradient entry to ``[-grad_clip, grad_clip]`` before the optimiser (``optax.clip``; Cosmo et al.
+        clip at 1e-4).
     reject_flips : bool
         Safeguard (off by default): a step that would flip a face not flipped before (normal reversed relative to
-        the initial mesh) is not taken; the learning rate is halved for the next try and grows back (x2 per
-        accepted step) to ``lr``. Rejected steps count towards ``steps`` and show as ``metrics["rejected"] = 1``.
+        the initial mesh) is not taken; the updates are halved for the next try and grow back (x2 per accepted
+        step) to full size. Rejected steps count towards ``steps`` and show as ``metrics["rejected"] = 1``.
         Measured on the isospectralisation preset (round_cuber, k = 20, 100 steps, ``benchmarks/RESULTS.md``):
         final error 0.0069 against 0.0061 at 1k, 0.0072-0.0074 against 0.0064 at 4k and 0.029 against 0.013 at
         16k, because faces that flip and recover mid-run are refused too; without it one 4k run ended with 2
@@ -447,144 +764,112 @@ def optimize_shape(
         Print progress every ``verbose`` steps (``True``: 10 lines over the run).
     callback : callable, optional
         ``callback(step, record)`` after every step with the host record (floats); returning True stops.
+    progress : bool, "auto" or None
+        A tqdm progress bar on stderr with the loss, the eigenvalue error (when the loss reports
+        ``metrics["eig_error"]``) and the time of the last step. ``"auto"`` (default): shown when stderr is a
+        terminal, so logs, pipes and CI jobs get no bar; ``True``: always; ``False`` / ``None``: never. The
+        ``verbose`` lines are printed above the bar.
+    progress_desc : str
+        Label of the progress bar.
 
     Returns
     -------
     OptimizeResult
+        ``history.mesh_quality``: minimum triangle quality, flipped and degenerate faces at every step.
 
     Notes
     -----
-    The step ``(v, adam_state, x0, preconditioner, decay) -> ...`` is jitted once; the preconditioner handle,
-    the warm start and the decay are traced, so no step recompiles. Each step does one eigensolve and one
-    backward pass through the custom VJP (no differentiation through solver iterations).
+    :meth:`ShapeOptimizer.step` is jitted once; the preconditioner and large-steps handles, the warm start, the
+    decay and the update scale are traced, so no step recompiles. Each step does one eigensolve and one backward
+    pass through the custom VJP (no differentiation through solver iterations).
     """
-    from ._precond import FactorizedPreconditioner
-
-    v0 = mesh.vertices
-    n = mesh.n_vertices
-    dtype = v0.dtype
-    if method not in ("auto", "lobpcg", "shift_invert", "dense"):
-        raise ValueError(f"method must be 'auto', 'lobpcg', 'shift_invert' or 'dense'; got {method!r}")
-    interior = _check_boundary(boundary, mesh)
-    n_sol = n if interior is None else int(interior.size)  # unknowns of the eigenproblem
-    if method == "auto":
-        method = "shift_invert" if (jax.default_backend() == "cpu" and n_sol <= AUTO_LOBPCG_N) else "lobpcg"
-    if eig_tol is None and method == "lobpcg":
-        eig_tol = 1e-6 if dtype == jnp.float64 else 1e-3
-    if free is None:
-        planar = bool(np.all(np.asarray(v0)[:, 2] == 0))
-        free = np.ones((n, 3), bool)
-        if planar:
-            free[:, 2] = False
-    free = np.array(free, bool).reshape(n, 3)
-    if fixed is not None:
-        fx = np.asarray(fixed)
-        free[fx if fx.dtype != bool else np.flatnonzero(fx)] = False
-    free_j = jnp.asarray(free, dtype)
-    n_eig = None if k is None else (k + 1 if interior is None else k)
-    use_lobpcg = method == "lobpcg" and k is not None
-
-    def operators(v):
-        C, M = laplacian(mesh.replace(vertices=v), mass=mass)
-        return (C, M) if interior is None else (C.restrict(interior), M.restrict(interior))
-
-    def objective(v, x0, precond, decay):
-        if n_eig is None:
-            loss, metrics = loss_fn(v, None, None, decay)
-            return loss, (metrics, x0, jnp.asarray(0), jnp.asarray(True), jnp.zeros(0, dtype))
-        C, M = operators(v)
-        kw: dict[str, Any] = dict(vjp=vjp, return_info=True, throw=False, tol=eig_tol)
-        if use_lobpcg:
-            kw.update(x0=x0, preconditioner=precond, guard=guard, maxiter=maxiter)
-        evals, evecs, info = eigsh(C, M, n_eig, method, **kw)
-        # the whole final block (guard columns included) on the unknowns (interior for Dirichlet)
-        new_x0 = info.block if use_lobpcg else x0
-        if interior is not None:
-            evecs = lift_interior(evecs, interior, n)
-        loss, metrics = loss_fn(v, evals, evecs, decay)
-        return loss, (metrics, new_x0, info.iterations, jnp.all(info.converged), jax.lax.stop_gradient(evals))
-
-    grad_fn = jax.value_and_grad(objective, has_aux=True)
-
-    @jax.jit
-    def step_fn(v, state, x0, precond, decay, lr_):
-        (loss, (metrics, new_x0, iters, conv, evals)), g = grad_fn(v, x0, precond, decay)
-        g = g * free_j
-        if grad_clip is not None:
-            g = jnp.clip(g, -grad_clip, grad_clip)
-        upd, state = adam_update(g, state, lr_)
-        return v + upd * free_j, state, new_x0, loss, metrics, iters, conv, evals
-
-    x0 = None
-    x0_cold = None
-    precond = None
-    if use_lobpcg:
-        x0_cold = jax.random.normal(jax.random.key(0), (n_sol, block_size(n_eig, n_sol, guard)), dtype)
-        x0 = x0_cold
-    v = v0
-    state = adam_init(v)
+    opt = ShapeOptimizer(mesh, loss_fn, k=k, optimizer=optimizer, lr=lr, parameterization=parameterization,
+                         large_steps_lambda=large_steps_lambda, large_steps_laplacian=large_steps_laplacian,
+                         method=method, boundary=boundary, mass=mass, vjp=vjp, guard=guard, eig_tol=eig_tol,
+                         maxiter=maxiter, free=free, fixed=fixed, grad_clip=grad_clip)
+    step_fn = jax.jit(opt.step)
+    dtype = opt.dtype
+    schedule = decay_schedule(steps, decay_target)
+    state = opt.init()
+    x0_cold = state.block
     every = max(steps // 10, 1) if verbose is True else int(verbose)
+    bar = progress_bar(steps, progress, desc=progress_desc)
     rec: dict[str, list] = {"loss": [], "iters": [], "conv": [], "time": []}
     mrec: dict[str, list] = {}
+    qrec: dict[str, list] = {"min_quality": [], "n_flipped": [], "n_degenerate": []}
     best, since_best, stopped, evals_last = np.inf, 0, "steps", None
     done = 0
-    faces_np = np.asarray(mesh.topology.faces)
-    x0_faces = _host_face_cross(np.asarray(v0, np.float64), faces_np)
-    n_flip = _n_flipped(x0_faces, x0_faces) if reject_flips else 0
+    n_flip0 = int(_quality_stats(mesh.vertices, opt._faces, opt._cross0)[1]) if reject_flips else 0
     lr_scale = 1.0
-    for i in range(steps):
-        t0 = time.perf_counter()
-        if use_lobpcg and (precond is None or i % max(precond_every, 1) == 0):
-            precond = FactorizedPreconditioner.build(*operators(v))
-        decay = cosine_decay(i, steps, decay_target).astype(dtype)
-        start = x0 if (warm_start or x0 is None) else x0_cold
-        v_new, state_new, x0_new, loss, metrics, iters, conv, evals = step_fn(
-            v, state, start, precond, decay, jnp.asarray(lr * lr_scale, dtype))
-        loss_f = float(loss)
-        rejected = False
-        if reject_flips:
-            rejected = _n_flipped(_host_face_cross(np.asarray(v_new, np.float64), faces_np), x0_faces) > n_flip
-            lr_scale = 0.5 * lr_scale if rejected else min(1.0, 2.0 * lr_scale)
-        dt = time.perf_counter() - t0
-        record = {"loss": loss_f, **{key: float(val) for key, val in metrics.items()}, "decay": float(decay),
-                  "rejected": float(rejected), "solver_iterations": int(iters), "converged": bool(conv), "time": dt}
-        if not np.isfinite(loss_f):
-            stopped = "nonfinite"
-            break
-        x0 = x0_new  # the block of the current point, rejected step or not
-        if not rejected:
-            v, state = v_new, state_new
-        evals_last = np.asarray(evals) if n_eig is not None else None
-        done = i + 1
-        rec["loss"].append(loss_f)
-        rec["iters"].append(int(iters))
-        rec["conv"].append(bool(conv))
-        rec["time"].append(dt)
-        for key in (*metrics, "decay", "rejected"):
-            mrec.setdefault(key, []).append(record[key])
-        if every and (i % every == 0 or i == steps - 1):
-            extra = " ".join(f"{key}={record[key]:.3e}" for key in metrics)
-            print(f"step {i:5d}  loss={loss_f:.4e}  {extra}  it={int(iters)}  {dt * 1e3:.0f} ms", flush=True)
-        if callback is not None and callback(i, record):
-            stopped = "callback"
-            break
-        if tol is not None and tol_metric in record and record[tol_metric] <= tol:
-            stopped = "tol"
-            break
-        if loss_f < best:
-            best, since_best = loss_f, 0
-        else:
-            since_best += 1
-            if patience is not None and since_best >= patience:
-                stopped = "patience"
+    try:
+        for i in range(steps):
+            t0 = time.perf_counter()
+            if opt.use_lobpcg and i > 0 and i % max(precond_every, 1) == 0:
+                state = opt.refresh(state)
+            if opt.use_lobpcg and not warm_start:
+                state = state._replace(block=x0_cold)
+            decay = schedule(i).astype(dtype)
+            new_state, info = step_fn(state, decay, jnp.asarray(lr_scale, dtype))
+            loss_f = float(info.loss)
+            rejected = False
+            if reject_flips:
+                rejected = int(info.n_flipped_next) > n_flip0
+                lr_scale = 0.5 * lr_scale if rejected else min(1.0, 2.0 * lr_scale)
+            dt = time.perf_counter() - t0
+            record = {"loss": loss_f, **{key: float(val) for key, val in info.metrics.items()}, "decay": float(decay),
+                      "rejected": float(rejected), "solver_iterations": int(info.iterations),
+                      "converged": bool(info.converged), "time": dt, "min_quality": float(info.min_quality),
+                      "n_flipped": int(info.n_flipped), "n_degenerate": int(info.n_degenerate)}
+            if not np.isfinite(loss_f):
+                stopped = "nonfinite"
                 break
+            # the block of the current point, rejected step or not
+            state = new_state if not rejected else state._replace(block=new_state.block)
+            evals_last = np.asarray(info.evals) if opt.n_eig is not None else None
+            done = i + 1
+            rec["loss"].append(loss_f)
+            rec["iters"].append(record["solver_iterations"])
+            rec["conv"].append(record["converged"])
+            rec["time"].append(dt)
+            for key in (*info.metrics, "decay", "rejected"):
+                mrec.setdefault(key, []).append(record[key])
+            for key in qrec:
+                qrec[key].append(record[key])
+            if not bar.disable:
+                err = f"  eig_error={record['eig_error']:.3e}" if "eig_error" in record else ""
+                bar.set_postfix_str(f"loss={loss_f:.4e}{err}  {dt * 1e3:.0f} ms/step", refresh=False)
+                bar.update()
+            if every and (i % every == 0 or i == steps - 1):
+                extra = " ".join(f"{key}={record[key]:.3e}" for key in info.metrics)
+                line = (f"step {i:5d}  loss={loss_f:.4e}  {extra}  min_q={record['min_quality']:.3f}  "
+                        f"it={record['solver_iterations']}  {dt * 1e3:.0f} ms")
+                if bar.disable:
+                    print(line, flush=True)
+                else:  # above the bar, which is redrawn below it
+                    bar.write(line)
+            if callback is not None and callback(i, record):
+                stopped = "callback"
+                break
+            if tol is not None and tol_metric in record and record[tol_metric] <= tol:
+                stopped = "tol"
+                break
+            if loss_f < best:
+                best, since_best = loss_f, 0
+            else:
+                since_best += 1
+                if patience is not None and since_best >= patience:
+                    stopped = "patience"
+                    break
+    finally:
+        bar.close()
     times = np.asarray(rec["time"])
     compile_time = float(max(times[0] - np.median(times[1:]), 0.0)) if times.size > 1 else 0.0
     history = OptimizeHistory(
         step=np.arange(done), loss=np.asarray(rec["loss"]), metrics={k_: np.asarray(x) for k_, x in mrec.items()},
         solver_iterations=np.asarray(rec["iters"]), converged=np.asarray(rec["conv"], bool), time=times,
+        mesh_quality={key: np.asarray(x) for key, x in qrec.items()},
     )
-    return OptimizeResult(mesh.replace(vertices=v), evals_last, history, stopped, compile_time)
+    return OptimizeResult(mesh.replace(vertices=opt.vertices(state)), evals_last, history, stopped, compile_time)
 
 
 class IsoWeights(NamedTuple):
@@ -661,7 +946,8 @@ def isospectralize(
         ``eigh`` differentiated by autodiff, the baseline of ``benchmarks/bench_optimize.py``); the same objective
         otherwise.
     **kwargs
-        :func:`optimize_shape` options (``method``, ``verbose``, ``callback``, ``tol``, ``patience``, ...);
+        :func:`optimize_shape` options (``method``, ``verbose``, ``callback``, ``progress``, ``tol``,
+        ``patience``, ...);
         ``tol`` defaults to stopping on ``eig_error``.
 
     Returns
@@ -718,5 +1004,6 @@ def isospectralize(
         return total, metrics
 
     kwargs.setdefault("tol_metric", "eig_error")
+    kwargs.setdefault("progress_desc", "isospectralize")
     return optimize_shape(mesh, loss_fn, steps, k=None if spectrum_fn is not None else k, lr=lr, mass=mass,
                           boundary=boundary, **kwargs)

@@ -287,6 +287,17 @@ class SymmetricSparse:
         return SymmetricSparse(pattern, self.diag[idx], self.offdiag[entries])
 
     def astype(self, dtype) -> SymmetricSparse:
+        """The same matrix with its values cast to ``dtype`` (the pattern is shared).
+
+        Parameters
+        ----------
+        dtype : dtype
+            Target dtype of ``diag`` and ``offdiag``, e.g. ``jnp.float32``.
+
+        Returns
+        -------
+        SymmetricSparse
+        """
         return SymmetricSparse(self.pattern, self.diag.astype(dtype), self.offdiag.astype(dtype))
 
     # -- conversions (host / small only) -------------------------------------------------------------------------

@@ -23,13 +23,14 @@ from ._mesh import Mesh
 __all__ = ["REGISTRY", "fetch", "cat", "lion", "cat_lion_landmarks", "lion2cat"]
 
 _BASE_URL = "https://raw.githubusercontent.com/RobinMagnet/pyFM/master/examples/data/"
-#: file name -> SHA-256 of the expected content
 REGISTRY = {
     "cat-00.off": "359d02a6b59a74a12eee396717d66169ae6375954c756a26f54b957881619016",
     "lion-00.off": "e2399470274687aaa317e3ccf546e11a13392a7f6058648494875d07ee3d644f",
     "landmarks.txt": "d20b165381bb8f75afd03197fc93c92a260afad806ce60c5cc5e76d94fc5c3d2",
     "lion2cat": "d705e0748d1dfc4dab90aa3060e44d05b4769598888a25eda4d5f0798d37ab3c",
 }
+"""File name -> SHA-256 of the expected content: the files :func:`fetch` knows, each checked after a download
+and when read from ``$JAXSPECTRAL_DATA``."""
 
 
 def _sha256(path: Path) -> str:

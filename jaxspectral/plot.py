@@ -1,9 +1,15 @@
-"""Matplotlib helpers: a mesh coloured by a per-vertex field, several views side by side, spectra, and the
-pictures of correspondence work: colour transfer through a point-to-point map and cumulative error curves.
+"""Figures: a mesh coloured by a per-vertex field, several views side by side, spectra, and the pictures of
+correspondence work (colour transfer through a point-to-point map, cumulative error curves).
 
-Needs matplotlib (``pip install jaxspectral[plot]``); imported lazily so the rest of the library does not.
-Rendering uses ``mpl_toolkits.mplot3d`` with faces sorted by depth, flat-shaded by the mean of their vertex
-values; good for notebooks and reports up to ~100k faces.
+Two back-ends, both optional (``pip install jaxspectral[plot]``) and imported lazily so the rest of the library
+does not need them:
+
+- matplotlib, static pictures (:func:`plot_mesh`, :func:`plot_fields`, :func:`plot_spectrum`, :func:`plot_map`,
+  :func:`plot_error_curves`): ``mpl_toolkits.mplot3d`` with faces sorted by depth, flat-shaded by the mean of
+  their vertex values; good for notebooks and reports up to ~100k faces;
+- plotly, interactive views to turn, zoom and hover (:func:`view_mesh`, :func:`view_points`, :func:`view_map`):
+  WebGL ``Mesh3d`` / ``Scatter3d`` traces, smooth per-vertex colours; they render in Jupyter and in HTML pages
+  (``fig.write_html``, the documentation site's notebooks).
 """
 
 from __future__ import annotations
@@ -24,6 +30,9 @@ __all__ = [
     "transfer_colors",
     "plot_map",
     "plot_error_curves",
+    "view_mesh",
+    "view_points",
+    "view_map",
 ]
 
 
@@ -363,3 +372,212 @@ def plot_error_curves(
     if new:
         ax.figure.tight_layout()
     return ax
+
+
+# -- interactive views (plotly) --------------------------------------------------------------------------------------
+
+
+def _go():
+    try:
+        import plotly.graph_objects as go
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError("the interactive views of jaxspectral.plot need plotly: pip install 'jaxspectral[plot]'") \
+            from err
+    return go
+
+
+def _rgb_strings(colors: np.ndarray) -> list[str]:
+    rgb = np.clip(np.round(255 * np.asarray(colors, dtype=np.float64)[:, :3]), 0, 255).astype(int)
+    return [f"rgb({r},{g},{b})" for r, g, b in rgb]
+
+
+def _mesh_trace(mesh: Mesh, values: Any, *, cmap: str, vmin: float | None, vmax: float | None, up: str,
+                name: str | None, showscale: bool, lighting: bool, decimals: int) -> Any:
+    go = _go()
+    v = np.round(np.asarray(mesh.vertices, dtype=np.float64) @ _UP[up].T, decimals)
+    f = np.asarray(mesh.faces)
+    kw: dict[str, Any] = {}
+    if values is None:
+        kw["color"] = "rgb(191,199,217)"
+    else:
+        vals = np.asarray(values, dtype=np.float64)
+        if vals.ndim == 2 and vals.shape[1] in (3, 4):  # per-vertex RGB(A) in [0, 1]
+            kw["vertexcolor"] = _rgb_strings(vals)
+        else:
+            vals = vals.reshape(-1)
+            if vals.shape[0] != v.shape[0]:
+                raise ValueError(f"values has {vals.shape[0]} entries for a mesh of {v.shape[0]} vertices")
+            kw.update(intensity=np.round(vals, 6), intensitymode="vertex", colorscale=cmap, cmin=vmin, cmax=vmax,
+                      showscale=showscale)
+    light = {"ambient": 0.45, "diffuse": 0.7, "specular": 0.05, "roughness": 0.9} if lighting else \
+        {"ambient": 1.0, "diffuse": 0.0, "specular": 0.0}
+    return go.Mesh3d(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2], name=name,
+                     flatshading=False, lighting=light, hoverinfo="name" if name else "skip", **kw)
+
+
+_SCENE = {"aspectmode": "data", "xaxis": {"visible": False}, "yaxis": {"visible": False},
+          "zaxis": {"visible": False}, "camera": {"eye": {"x": 1.25, "y": -1.25, "z": 0.6}}}
+
+
+def view_mesh(
+    mesh: Mesh,
+    values: Any = None,
+    *,
+    cmap: str = "viridis",
+    vmin: float | None = None,
+    vmax: float | None = None,
+    title: str | None = None,
+    up: str = "z",
+    lighting: bool = True,
+    height: int = 480,
+    decimals: int = 5,
+) -> Any:
+    """An interactive 3-D view of ``mesh`` coloured by a per-vertex field (plotly).
+
+    Parameters
+    ----------
+    mesh : Mesh
+        The surface.
+    values : array_like (n,) or (n, 3) / (n, 4), optional
+        Per-vertex scalars (an eigenfunction, a descriptor channel, a distance), interpolated across faces through
+        ``cmap``; or per-vertex RGB(A) colours in [0, 1] (e.g. :func:`coordinate_colors`), used as they are.
+    cmap : str
+        A plotly colour scale name (``"viridis"``, ``"magma"``, ``"RdBu"``, ...).
+    vmin, vmax : float, optional
+        Range of the colour scale (default: the field's range).
+    title : str, optional
+        Figure title.
+    up : {"z", "y", "x"}
+        Which mesh axis points up (scans are often y-up).
+    lighting : bool
+        Diffuse lighting (else flat colours, for reading values off exactly).
+    height : int
+        Figure height in pixels.
+    decimals : int
+        Coordinates are rounded to this many decimals, which keeps the HTML of a page small.
+
+    Returns
+    -------
+    plotly.graph_objects.Figure
+        Show it with ``fig.show()`` (or as a notebook cell's value); ``fig.write_html(path)`` saves a standalone
+        page.
+    """
+    go = _go()
+    trace = _mesh_trace(mesh, values, cmap=cmap, vmin=vmin, vmax=vmax, up=up, name=title, showscale=True,
+                        lighting=lighting, decimals=decimals)
+    fig = go.Figure(trace)
+    fig.update_layout(title=title, scene=_SCENE, height=height, margin={"l": 0, "r": 0, "t": 40 if title else 0,
+                                                                         "b": 0})
+    return fig
+
+
+def view_points(
+    points: Any,
+    values: Any = None,
+    *,
+    size: float = 2.0,
+    cmap: str = "viridis",
+    vmin: float | None = None,
+    vmax: float | None = None,
+    title: str | None = None,
+    up: str = "z",
+    height: int = 480,
+) -> Any:
+    """An interactive 3-D view of a point cloud, optionally coloured per point (plotly).
+
+    Parameters
+    ----------
+    points : Mesh or array_like (n, 3)
+        Positions (a mesh's vertices are used as they are, without faces).
+    values : array_like (n,) or (n, 3) / (n, 4), optional
+        Per-point scalars mapped through ``cmap``, or RGB(A) colours in [0, 1].
+    size : float
+        Marker size in pixels.
+    cmap : str
+        A plotly colour scale name.
+    vmin, vmax : float, optional
+        Range of the colour scale (default: the values' range).
+    title : str, optional
+        Figure title.
+    up : {"z", "y", "x"}
+        Which axis points up.
+    height : int
+        Figure height in pixels.
+
+    Returns
+    -------
+    plotly.graph_objects.Figure
+    """
+    go = _go()
+    p = np.asarray(points.vertices if isinstance(points, Mesh) else points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"expected (n, 3) points, got shape {p.shape}")
+    p = p @ _UP[up].T
+    marker: dict[str, Any] = {"size": size}
+    if values is not None:
+        vals = np.asarray(values, dtype=np.float64)
+        if vals.ndim == 2 and vals.shape[1] in (3, 4):
+            marker["color"] = _rgb_strings(vals)
+        else:
+            marker.update(color=vals.reshape(-1), colorscale=cmap, cmin=vmin, cmax=vmax, showscale=True)
+    fig = go.Figure(go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="markers", marker=marker, name=title,
+                                 hoverinfo="skip"))
+    fig.update_layout(title=title, scene=_SCENE, height=height, margin={"l": 0, "r": 0, "t": 40 if title else 0,
+                                                                         "b": 0})
+    return fig
+
+
+def view_map(
+    mesh1: Mesh,
+    mesh2: Mesh,
+    p2p_21: Any,
+    *,
+    colors1: Any = None,
+    titles: Sequence[str] | None = None,
+    up: str = "z",
+    up2: str | None = None,
+    height: int = 460,
+    decimals: int = 5,
+) -> Any:
+    """An interactive side-by-side view of a correspondence: mesh 1 coloured, mesh 2 with the colours transferred
+    through ``p2p_21`` (plotly). Each shape turns on its own.
+
+    Parameters
+    ----------
+    mesh1, mesh2 : Mesh
+        The shapes; ``p2p_21[y]`` is the mesh-1 vertex of mesh-2 vertex ``y`` (the convention of
+        :func:`jaxspectral.match` and :func:`jaxspectral.fmap_to_p2p`).
+    p2p_21 : array_like of int (n2,)
+        The point-to-point map from mesh 2 to mesh 1.
+    colors1 : array_like (n1, 3), optional
+        Colours of mesh 1 in [0, 1]; default :func:`coordinate_colors` (RGB = position in the bounding box).
+    titles : (str, str), optional
+        Titles of the two views; default ``("mesh 1", "mesh 2 (colours through the map)")``.
+    up, up2 : {"z", "y", "x"}
+        Which axis points up on mesh 1 and mesh 2 (``up2`` defaults to ``up``).
+    height : int
+        Figure height in pixels.
+    decimals : int
+        Coordinates are rounded to this many decimals (smaller pages).
+
+    Returns
+    -------
+    plotly.graph_objects.Figure
+        Two 3-D scenes side by side.
+    """
+    _go()  # a clear ImportError without plotly
+    from plotly.subplots import make_subplots
+
+    colors1 = coordinate_colors(mesh1) if colors1 is None else np.asarray(colors1, dtype=np.float64)
+    colors2 = transfer_colors(colors1, p2p_21)
+    if colors2.shape[0] != mesh2.n_vertices:
+        raise ValueError(f"p2p_21 has {colors2.shape[0]} entries; mesh 2 has {mesh2.n_vertices} vertices")
+    titles = ("mesh 1", "mesh 2 (colours through the map)") if titles is None else tuple(titles)
+    fig = make_subplots(rows=1, cols=2, specs=[[{"type": "scene"}, {"type": "scene"}]], subplot_titles=titles,
+                        horizontal_spacing=0.01)
+    for col, (mesh, colors, axis) in enumerate(((mesh1, colors1, up), (mesh2, colors2, up2 or up)), start=1):
+        fig.add_trace(_mesh_trace(mesh, colors, cmap="viridis", vmin=None, vmax=None, up=axis, name=titles[col - 1],
+                                  showscale=False, lighting=True, decimals=decimals), row=1, col=col)
+    fig.update_layout(scene=_SCENE, scene2=_SCENE, height=height, margin={"l": 0, "r": 0, "t": 30, "b": 0},
+                      showlegend=False)
+    return fig

@@ -99,6 +99,7 @@ def disc(rings: int = 12, radius: float = 1.0, dtype: Any = None) -> Mesh:
 
 
 NAMES = ("icosphere", "ellipsoid", "torus", "capsule", "cylinder", "square", "disc")
+"""Names of the built-in shapes, as :func:`by_name` and the command line's ``--shape`` accept them."""
 
 
 def by_name(name: str, resolution: int | None = None, dtype: Any = None) -> Mesh:

@@ -20,6 +20,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
+import optax
 
 import jaxspectral as js
 import jaxspectral.plot as jsp
@@ -169,6 +170,25 @@ The fitted map is right at the coarse scale but noisy (and may swap symmetric pa
 refinement makes the transfer smooth."""),
     new_code_cell('''titles = [names[0], "ground truth", *maps]
 fig = jsp.plot_map(mesh1, mesh2, {"ground truth": gt_21, **maps}, titles=titles, up=up, view=(15, -60), size=2.6)'''),
+    new_markdown_cell("""### Interactive colour transfer: cat → lion
+The same colour transfer in 3-D, to turn with the mouse (drag to rotate, scroll to zoom; each shape turns on its
+own): `jsp.view_map` draws both meshes as plotly WebGL surfaces, the lion coloured through the ZoomOut map.
+In quick mode the cell matches the cat and lion scans with `js.match`'s defaults when the files are at hand
+(`../shared/data/pyfm` or a download), so the rendered notebook always shows cat → lion; without them, the bumpy
+spheres above."""),
+    new_code_cell('''import plotly.io as pio
+
+pio.renderers.default = "plotly_mimetype+notebook"  # interactive in Jupyter and in HTML exports of the notebook
+have_scans = not QUICK or (shared / "cat-00.off").exists() or bool(os.environ.get("JAXSPECTRAL_DATA"))
+if QUICK and have_scans:
+    cat, lion = js.datasets.cat(), js.datasets.lion()
+    t0 = time.perf_counter()
+    p2p_view = js.match(cat, lion, landmarks=js.datasets.cat_lion_landmarks(5)).p2p_21
+    print(f"js.match cat -> lion (defaults): {time.perf_counter() - t0:.1f} s")
+    view = (cat, lion, p2p_view, ("cat", "lion: colours through the ZoomOut map"), "y")
+else:
+    view = (mesh1, mesh2, res.p2p_21, (names[0], f"{names[1]}: colours through the ZoomOut map"), up)
+jsp.view_map(view[0], view[1], view[2], titles=view[3], up=view[4])'''),
     new_markdown_cell("""### Cumulative error curves
 The fraction of mesh-2 vertices whose match lies within a given normalised geodesic distance of the truth
 (higher is better), and where on mesh 2 the fitted and refined maps err."""),
@@ -227,15 +247,17 @@ g_cf = jax.grad(loss)(theta0)
 g_it = jax.grad(loss)(theta0, "lbfgs")
 print(f"{A0.shape[1]} weights; loss {float(loss(theta0)):.4f}; gradient closed form vs optimistix (implicit): "
       f"relative difference {float(jnp.linalg.norm(g_it - g_cf) / jnp.linalg.norm(g_cf)):.1e}")'''),
-    new_markdown_cell("Adam on `theta` (`js.adam_init` / `js.adam_update`), each step a fit and its gradient:"),
+    new_markdown_cell("Adam on `theta` (optax: `optax.adam(0.1)`, its `init` / `update` and `optax.apply_updates`), "
+                      "each step a fit and its gradient:"),
     new_code_cell('''steps = 15 if QUICK else 30
 value_and_grad = jax.jit(jax.value_and_grad(loss))
-theta, state, history = theta0, js.adam_init(theta0), []
+optimizer = optax.adam(0.1)
+theta, state, history = theta0, optimizer.init(theta0), []
 t0 = time.perf_counter()
 for _ in range(steps):
     value, g = value_and_grad(theta)
-    update, state = js.adam_update(g, state, 0.1)
-    theta = theta + update
+    updates, state = optimizer.update(g, state, theta)
+    theta = optax.apply_updates(theta, updates)
     history.append(float(value))
 history.append(float(loss(theta)))
 print(f"{steps} steps in {time.perf_counter() - t0:.1f} s: loss {history[0]:.4f} -> {history[-1]:.4f}")

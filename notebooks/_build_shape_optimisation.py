@@ -81,6 +81,43 @@ axes[1].semilogy(h.metrics["decay"], "--", label="regulariser decay")
 axes[1].set(xlabel="step", title="objective")
 axes[1].legend(fontsize=8)
 fig.tight_layout()'''),
+    new_markdown_cell("""## Keeping the mesh healthy: plain Adam, regularisers, large steps
+Three ways to run the same problem, each reporting its mesh health along the way (`history.mesh_quality`: the
+minimum triangle quality `4 sqrt(3) A / sum l^2` and the flipped faces of every evaluated step):
+
+- the preset: Adam on the vertex positions (`optax.adam`, any optax transformation can be passed as `optimizer=`);
+- the same with a stronger triangle-quality barrier (faces pushed back below 80% of their initial quality);
+- large steps (Nicolet et al. 2021): Adam on the differential coordinates `u = (I + lambda L) x`, recovered by a
+  sparse Cholesky solve whose factor is made once (`parameterization="large_steps"`).
+
+Note the start: round_cuber_1000's worst triangle already has quality 0.16."""),
+    new_code_cell('''import optax
+
+edges = np.asarray(source.vertices)[source.edges]
+mean_edge = float(np.mean(np.linalg.norm(edges[:, 0] - edges[:, 1], axis=1)))
+variants = {
+    "Adam (preset)": {},
+    "Adam + quality barrier": dict(quality_fraction=0.8, weights=js.IsoWeights(quality=1.0)),
+    "large steps, lambda 0.2": dict(parameterization="large_steps", large_steps_lambda=0.2,
+                                    optimizer=optax.adam(0.04 * mean_edge)),
+}
+steps_c = 10 if QUICK else 100
+runs = {}
+for name, kw in variants.items():
+    r = js.isospectralize(source, target, K, steps_c, method="shift_invert", **kw)
+    runs[name] = r
+    mq = r.history.mesh_quality
+    print(f"{name:<26} error {r.history.metrics['eig_error'][-1]:.4f}  min quality along the run "
+          f"{mq['min_quality'].min():.3f}  max flipped {mq['n_flipped'].max()}  "
+          f"{np.median(r.history.time[1:]) * 1e3:.0f} ms/step")
+fig, axes = plt.subplots(1, 2, figsize=(10, 3))
+for name, r in runs.items():
+    axes[0].semilogy(r.history.metrics["eig_error"], label=name)
+    axes[1].plot(r.history.mesh_quality["min_quality"], label=name)
+axes[0].set(xlabel="step", ylabel="mean relative error")
+axes[1].set(xlabel="step", ylabel="minimum triangle quality")
+axes[1].legend(fontsize=8)
+fig.tight_layout()'''),
     new_markdown_cell("""## Before and after
 Colour: displacement magnitude. The optimised shape should move from the round cube towards the target
 (for `round_cuber_out`, an outward-bulged cube); the spectrum alone fixes the shape only up to isometry, so

@@ -1,7 +1,9 @@
-"""Shared fixtures: float64 everywhere, rank promotion errors, and the location of ../shared data."""
+"""Shared fixtures: float64 everywhere, rank promotion errors, the location of ../shared data, and the oracle
+libraries of the test extra (a failed import is a failure in CI, not a skip)."""
 
 from __future__ import annotations
 
+import importlib
 import os
 
 # JAX's CPU eigh calls OpenBLAS, whose threads fight XLA's on small machines (a 360 x 360 eigh: 1.9 s instead
@@ -16,6 +18,30 @@ jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 _ROOT = Path(__file__).resolve().parents[1]
+
+
+def in_ci() -> bool:
+    """``CI`` is set to a true value (``.ci/run`` exports ``CI=true``)."""
+    return os.environ.get("CI", "").strip().lower() in ("1", "true", "yes")
+
+
+def import_oracle(name: str):
+    """Import a library of the ``test`` extra that tests compare against (libigl, pyFM, gpytoolbox,
+    robust_laplacian, nbclient, ...). Outside CI a missing one skips the test with the reason; in CI it fails it:
+    an install that silently lost an oracle must not turn its checks into skips."""
+    try:
+        return importlib.import_module(name)
+    except ImportError as e:
+        msg = f"oracle library {name!r} is not importable ({e}); it is in the test extra (pip install -e '.[test]')"
+        if in_ci():
+            pytest.fail(f"{msg}: in CI its checks must run, not skip", pytrace=False)
+        pytest.skip(msg)
+
+
+@pytest.fixture(scope="session")
+def oracle():
+    """``oracle("igl")`` imports an oracle library: skip outside CI when missing, fail in CI (:func:`import_oracle`)."""
+    return import_oracle
 
 
 def _shared_dir() -> Path | None:

@@ -37,6 +37,42 @@ def test_spectrum_errors(capsys, tmp_path):
     assert "1 <= k < n = 12" in capsys.readouterr().err
 
 
+def _write_off(path, v, f):
+    """An OFF file written as is (exporters may clean the faces)."""
+    with open(path, "w") as fh:
+        fh.write(f"OFF\n{len(v)} {len(f)} 0\n")
+        np.savetxt(fh, v, fmt="%.17g")
+        np.savetxt(fh, np.hstack([np.full((len(f), 1), 3), f]), fmt="%d")
+
+
+def test_spectrum_of_a_dirty_mesh_file(tmp_path, capsys, oracle):
+    """Duplicate face, non-manifold edge and an unreferenced vertex: warnings on stderr, the spectrum of the faces
+    as given (libigl's), eigenvectors with one row per vertex of the file; --strict refuses."""
+    igl = oracle("igl")
+    import scipy.sparse.linalg
+
+    s = js.shapes.icosphere(2)
+    v = np.vstack([np.asarray(s.vertices), [[3.0, 3, 3]]])  # vertex 162 is unreferenced
+    f = np.vstack([s.faces, s.faces[5]])  # face 320 duplicates face 5
+    path = tmp_path / "dirty.off"
+    _write_off(path, v, f)
+    out = tmp_path / "s.npz"
+    assert main(["spectrum", str(path), "-k", "6", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    assert "jaxspectral: warning" in captured.err and "duplicate faces: faces [5, 320]" in captured.err
+    assert "non-manifold edge" in captured.err and "unreferenced" in captured.err
+    assert "1 unreferenced vertices left out" in captured.out
+    data = np.load(out)
+    assert data["evecs"].shape == (163, 6) and np.all(data["evecs"][162] == 0)
+    used = np.arange(162)
+    C = -igl.cotmatrix(v[used], f)
+    M = igl.massmatrix(v[used], f, igl.MASSMATRIX_TYPE_BARYCENTRIC)
+    ref = np.sort(scipy.sparse.linalg.eigsh(C.tocsc(), k=6, M=M.tocsc(), sigma=-0.01, return_eigenvectors=False))
+    np.testing.assert_allclose(data["evals"], ref, rtol=1e-8, atol=1e-9)
+    assert main(["spectrum", str(path), "-k", "6", "--strict"]) == 2
+    assert "duplicate faces" in capsys.readouterr().err
+
+
 def test_demo_quick(capsys):
     assert main(["demo", "--quick"]) == 0
     out = capsys.readouterr().out

@@ -30,9 +30,9 @@ def _rotation(seed):
 
 
 @pytest.mark.parametrize("scaled", [False, True])
-def test_hks_wks_equal_pyfm(cat_pairs, scaled):
-    hks_ref = pytest.importorskip("pyFM.signatures.HKS_functions")
-    wks_ref = pytest.importorskip("pyFM.signatures.WKS_functions")
+def test_hks_wks_equal_pyfm(cat_pairs, scaled, oracle):
+    hks_ref = oracle("pyFM.signatures.HKS_functions")
+    wks_ref = oracle("pyFM.signatures.WKS_functions")
     w, U = cat_pairs
     wn, Un = np.asarray(w), np.asarray(U)
     t = js.hks_times(w, 100)

@@ -273,3 +273,26 @@ def test_dirichlet_spectrum_float32(small_disc):
     g, g64 = lam1(m32), lam1(m64)
     assert g.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(g), np.asarray(g64), atol=1e-3 * float(jnp.abs(g64).max()))
+
+
+# -- layering --------------------------------------------------------------------------------------------------------
+
+
+def test_operator_layer_imports_nothing_from_the_eigen_layer():
+    """``_operators`` (matrices) must not import ``_eigsh`` / ``_spectra`` (eigensolvers), not even lazily or under
+    TYPE_CHECKING: the eigen layer imports the operator layer, never the reverse."""
+    import ast
+    import inspect
+
+    import jaxspectral._operators as ops
+
+    eigen_layer = {"_eigsh", "_spectra", "_eigvjp", "_lobpcg", "_batch"}
+    imported = set()
+    for node in ast.walk(ast.parse(inspect.getsource(ops))):
+        if isinstance(node, ast.ImportFrom):
+            imported.add((node.module or "").rsplit(".", 1)[-1])
+        elif isinstance(node, ast.Import):
+            imported.update(alias.name.rsplit(".", 1)[-1] for alias in node.names)
+    assert not imported & eigen_layer, imported & eigen_layer
+    assert not hasattr(ops, "dirichlet_spectrum")
+    assert js.dirichlet_spectrum.__module__ == "jaxspectral._spectra"

@@ -280,8 +280,9 @@ def test_repeated_eigenvalues_sphere(method):
     def eig_sum(v):
         return jnp.sum(js.spectrum(mesh.replace(vertices=v), 16, method=method)[0])
 
-    _fd_check(eig_sum, mesh.vertices, 1e-4)
-    _fd_check(_projector_loss(mesh, method, weights), mesh.vertices, 1e-4)
+    # measured 2e-11 .. 4e-8 relative over the three methods and two directions
+    _fd_check(eig_sum, mesh.vertices, 1e-6)
+    _fd_check(_projector_loss(mesh, method, weights), mesh.vertices, 1e-6)
 
 
 def test_eigh_autodiff_fails_where_ours_does_not():
@@ -296,9 +297,163 @@ def test_eigh_autodiff_fails_where_ours_does_not():
         return jnp.sum(CLUSTER_WEIGHTS[None, :] * U**2 * weights[:, None])
 
     g_eigh = np.asarray(jax.grad(loss_eigh)(mesh.vertices))
-    _fd_check(_projector_loss(mesh, "dense", weights), mesh.vertices, 1e-4)  # finite and correct
+    _fd_check(_projector_loss(mesh, "dense", weights), mesh.vertices, 1e-6)  # finite and correct
     # jnp.linalg.eigh differentiates 1 / (lambda_i - lambda_j) inside each cluster: NaN or garbage
     d = jnp.asarray(np.random.default_rng(0).standard_normal(mesh.vertices.shape))
     h = 1e-5
     fd = float((loss_eigh(mesh.vertices + h * d) - loss_eigh(mesh.vertices - h * d)) / (2 * h))
     assert (not np.isfinite(g_eigh).all()) or abs(float(np.vdot(g_eigh, d)) - fd) > 1e-2 * abs(fd)
+
+
+# -- gradients that report their own failure --------------------------------------------------------------------------
+
+
+def _heat(mesh, k, method, throw=True):
+    weights = jnp.asarray(np.random.default_rng(5).uniform(size=mesh.n_vertices))
+
+    def loss(v):
+        w, U = js.spectrum(mesh.replace(vertices=v), k, method=method, throw=throw)
+        return jnp.sum(jnp.exp(-0.1 * w)[None, :] * U**2 * weights[:, None])
+
+    return loss
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_k_cutting_a_cluster_raises_or_flags(method):
+    """icosphere(2), k = 3 cuts the triplet after the zero eigenvalue: no gradient exists. ``throw=True`` raises,
+    eagerly and under jit; ``throw=False`` flags it in the info and warns (forward and backward)."""
+    mesh = js.shapes.icosphere(2)
+    C, M = js.laplacian(mesh)
+    w, _, info = js.eigsh(C, M, 3, method=method, return_info=True)
+    assert bool(info.split_cluster)
+    np.testing.assert_allclose(info.next_eigenvalue, w[-1], rtol=1e-9)
+    loss = _heat(mesh, 3, method)
+    with pytest.raises(Exception, match="gradient undefined"):
+        jax.block_until_ready(jax.grad(loss)(mesh.vertices))
+    with pytest.raises(Exception, match="gradient undefined"):
+        jax.block_until_ready(jax.jit(jax.grad(loss))(mesh.vertices))
+    eig_only = lambda v: jnp.sum(js.spectrum(mesh.replace(vertices=v), 3, method=method)[0])  # noqa: E731
+    with pytest.raises(Exception, match="gradient undefined"):
+        jax.block_until_ready(jax.grad(eig_only)(mesh.vertices))
+    with pytest.warns(js.GradientWarning) as rec:
+        g = jax.block_until_ready(jax.grad(_heat(mesh, 3, method, throw=False))(mesh.vertices))
+    assert np.isfinite(np.asarray(g)).all()
+    text = " ".join(str(r.message) for r in rec)
+    assert "k = 3 ends inside a cluster" in text and "gradient undefined" in text
+    # a loss that does not touch the cut pairs keeps its (well-defined) gradient
+    first = lambda v: js.spectrum(mesh.replace(vertices=v), 3, method=method)[0][0] ** 2  # noqa: E731
+    assert np.isfinite(np.asarray(jax.grad(first)(mesh.vertices))).all()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_complete_cluster_k_gives_exact_gradients(method):
+    mesh = js.shapes.icosphere(2)
+    C, M = js.laplacian(mesh)
+    k = js.complete_cluster_k(js.eigsh(C, M, 12, method="dense")[0], 3)
+    assert k == 4
+    w, _, info = js.eigsh(C, M, k, method=method, return_info=True)
+    assert not bool(info.split_cluster)
+    weights = jnp.asarray(np.random.default_rng(5).uniform(size=mesh.n_vertices))
+    g = jnp.array([1.0, 0.5, 0.5, 0.5])  # constant on each cluster: the exact case of the rule (module docstring)
+
+    def loss(v):
+        w, U = js.spectrum(mesh.replace(vertices=v), k, method=method, throw=False)
+        return jnp.sum(w) + jnp.sum(g[None, :] * U**2 * weights[:, None])
+
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", js.GradientWarning)  # converged CG, no cut: no warning
+        # measured: 2e-9 relative (dense, shift-invert), 4e-9 (LOBPCG)
+        _fd_check(loss, mesh.vertices, 1e-7)
+
+
+def test_complete_cluster_k_checks():
+    w = jnp.array([0.0, 2.0, 2.0, 2.0, 6.0, 6.0])
+    assert js.complete_cluster_k(w, 1) == 1 and js.complete_cluster_k(w, 2) == 4
+    with pytest.raises(ValueError, match="compute more"):
+        js.complete_cluster_k(w, 5)
+    with pytest.raises(ValueError, match="1 <= k"):
+        js.complete_cluster_k(w, 6)
+
+
+def test_unconverged_projected_cg_raises_or_warns():
+    """The exact VJP's CG flag is no longer dropped: 2 iterations cannot solve it."""
+    mesh = js.shapes.ellipsoid(1)
+    weights = jnp.asarray(np.random.default_rng(1).uniform(size=mesh.n_vertices))
+
+    def loss(v, throw):
+        C, M = js.laplacian(mesh.replace(vertices=v))
+        w, U = js.eigsh(jax.lax.stop_gradient(C), jax.lax.stop_gradient(M), 6, method="shift_invert")
+        w, U = js.attach_vjp(C, M, w, U, cg_maxiter=2, throw=throw)
+        return jnp.sum(U**2 * weights[:, None])
+
+    with pytest.raises(Exception, match="did not converge"):
+        jax.block_until_ready(jax.grad(loss)(mesh.vertices, True))
+    with pytest.warns(js.GradientWarning, match="did not converge"):
+        jax.block_until_ready(jax.grad(loss)(mesh.vertices, False))
+
+
+@pytest.mark.parametrize("method", ["shift_invert", "lobpcg"])
+def test_factor_key_once_per_solve(method):
+    """The host factor's digest is computed once per solve (LOBPCG's loop and the backward CG reuse it), not on
+    every preconditioner application (it was: one SHA-1 of all values per CG iteration)."""
+    import jaxspectral._eigsh as es
+
+    mesh = js.shapes.torus(40, 16)  # 640 vertices, eigenvalues in pairs
+    C, M = js.laplacian(mesh)
+    k = js.complete_cluster_k(js.eigsh(C, M, 20, method="dense")[0], 12)
+    loss = _heat(mesh, k, method)
+    jax.block_until_ready(jax.grad(loss)(mesh.vertices))  # compile
+    before = es._FACTORS.n_digests
+    jax.block_until_ready(jax.grad(loss)(mesh.vertices * 1.01))
+    # shift-invert: one digest in the backward solve; LOBPCG: one before its loop, reused by the backward CG
+    assert es._FACTORS.n_digests - before == 1
+
+
+def test_factor_cache_under_concurrent_callbacks():
+    """Four threads differentiate through the shift-invert solver at once (their callbacks, factorisations and
+    solves interleave on the shared cache): the same gradients as one after the other."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    base = js.shapes.icosphere(2)
+    meshes = [base.replace(vertices=base.vertices * jnp.array([[1.0 + 0.1 * i, 1.0, 1.0 - 0.05 * i]]))
+              for i in range(4)]
+    fns = [jax.jit(jax.grad(_heat(m, 9, "shift_invert"))) for m in meshes]
+    ref = [np.asarray(f(m.vertices)) for f, m in zip(fns, meshes, strict=True)]
+    import jaxspectral._eigsh as es
+
+    es._FACTORS.store.clear()
+    with ThreadPoolExecutor(4) as pool:
+        for _ in range(2):
+            out = list(pool.map(lambda fm: np.asarray(fm[0](fm[1].vertices)), zip(fns, meshes, strict=True)))
+            for a, b in zip(out, ref, strict=True):
+                np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_eager_checks_are_one_device_reduction(monkeypatch):
+    """Eager input checks copy nothing to the host when the input is valid (one fused reduction)."""
+    C, M = js.laplacian(js.shapes.icosphere(1))
+    copies = []
+    real = np.asarray
+    import jaxspectral._eigsh as es
+
+    monkeypatch.setattr(es.np, "asarray", lambda a, *args, **kw: copies.append(getattr(a, "shape", None))
+                        or real(a, *args, **kw))
+    es._check_args(C, M, 4, "dense")
+    assert copies == [(6,)]
+    bad = js.SymmetricSparse(M.pattern, M.diag.at[3].set(0.0), M.offdiag)
+    with pytest.raises(ValueError, match="diagonal entry 3"):
+        es._check_args(C, bad, 4, "dense")
+
+
+def test_float32_on_a_real_scan(lion):
+    """The README's float32 claim on a real mesh, outside the slow tests: eigenvalues of the float32 lion (5k
+    vertices, LOBPCG in float32) within ~1e-4 of the float64 SciPy spectrum (measured 7.9e-5; shift-invert, whose
+    host solve is float64, 6.6e-5: the float32 geometry sets the floor)."""
+    C64, M64 = js.laplacian(lion)
+    ref = _scipy_reference(C64, M64, 30)
+    C, M = js.laplacian(js.Mesh(np.asarray(lion.vertices, np.float32), lion.faces, dtype=jnp.float32))
+    w, U, info = js.eigsh(C, M, 30, method="lobpcg", return_info=True)
+    assert w.dtype == U.dtype == jnp.float32 and bool(jnp.all(info.converged))
+    np.testing.assert_allclose(np.asarray(w[1:], np.float64), ref[1:], rtol=1.2e-4)

@@ -504,8 +504,8 @@ def test_heat_geodesics_float32_mesh():
     np.testing.assert_allclose(d32, d64, atol=1e-4)
 
 
-def test_geodesics_agree_with_pyfm(cat):
-    trimesh_mod = pytest.importorskip("pyFM.mesh")
+def test_geodesics_agree_with_pyfm(cat, oracle):
+    trimesh_mod = oracle("pyFM.mesh")
     src = np.arange(0, 7000, 1000)
     ref = np.stack([trimesh_mod.TriMesh(np.asarray(cat.vertices), cat.faces).geodesic_from(int(i)) for i in src])
     ours = js.geodesic_distances(cat, src)
@@ -543,11 +543,11 @@ def test_cat_lion_reference_setting(cat, lion, shared_data):
     lowpass = js.zoomout_lowpass_weights(res.evals2, 35, 100, 1.2)  # match's default refinement, on to 100
     _, p_zo100 = js.zoomout(res.fmap_fit, res.evecs1, res.evecs2, M2, k_end=100, oversample=1.2,
                             column_weights=lowpass, nn_dtype=jnp.float32)
-    # measured (ours / pyFM in the same run and metric, benchmarks/RESULTS.md): fitted 36.0 / 49.1, ICP 19.7 / 24.4,
-    # ZoomOut to 50 19.9 / 21.2, to 100 19.8 / 25.0; the thresholds are pyFM's best: 49.0 / 24.3 / 21.8
-    assert err(res.p2p_fit) <= 49.0
-    assert err(p_icp) <= 24.3
-    assert err(res.p2p_21) <= 21.8
+    # our published figures (README, benchmarks/RESULTS.md; pyFM in the same run and metric: 49.1 / 24.4 / 21.2 /
+    # 25.0): fitted 36.0, ICP 19.7, ZoomOut to 50 19.9, to 100 19.8; asserted with a 0.3 (~1.5%) margin
+    errors = [err(res.p2p_fit), err(p_icp), err(res.p2p_21), err(p_zo100)]
+    for e, published in zip(errors, (36.0, 19.7, 19.9, 19.8), strict=True):
+        assert e <= published + 0.3, (errors, published)
     # and ZoomOut on to 100 is no worse than to 50 (without the low-pass: 19.8 -> 21.1; plain square ZoomOut 25.0)
     assert err(p_zo100) <= err(res.p2p_21)
 

@@ -216,3 +216,18 @@ def test_cat_k200_amg_and_float32(cat):
     res = _solve(C32, M32, k, precond=FactorizedPreconditioner.build(C32, M32), maxiter=1000)
     assert bool(jnp.all(res.converged))
     np.testing.assert_allclose(np.asarray(res.eigenvalues[1:], np.float64), w_ref[1:], rtol=1e-4)
+
+
+def test_warm_started_lobpcg_isospectralisation():
+    """The warm-started LOBPCG path of shape optimisation (each step starts from the last step's block), outside
+    the slow tests: converged every step, fewer iterations than the cold first step, the error falls."""
+    src = js.shapes.icosphere(2)
+    src = src.replace(vertices=src.vertices * jnp.array([[1.2, 1.0, 0.85]]))  # simple spectrum: no cut cluster
+    target = js.spectrum(src.replace(vertices=src.vertices * jnp.array([[1.1, 1.0, 0.9]])), 9, method="dense")[0]
+    res = js.isospectralize(src, target, 8, 15, method="lobpcg")
+    h = res.history
+    assert h.converged.all() and res.stopped == "steps"
+    # measured: 7 cold, then 5-6 per warm step; error 0.057 -> 0.020
+    assert np.median(h.solver_iterations[1:]) < h.solver_iterations[0]
+    err = h.metrics["eig_error"]
+    assert err[-1] < 0.5 * err[0]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import warnings
 
 import jax
@@ -32,11 +33,8 @@ TWO = np.array([[0, 1, 2], [1, 3, 2]])
         (TRI, np.array([[0, 1, 2], [0.5, 1, 2]]), "integer vertex indices"),
         (np.array([[0.0, 0, 0], [1, np.nan, 0], [0, 1, 0], [1, 1, 0]]), TWO, "vertex 1 has a non-finite"),
         (np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, np.inf]]), TWO, "vertex 3 has a non-finite"),
-        (TRI, np.array([[0, 1, 2], [1, 3, 2], [2, 1, 0]]), r"duplicate faces: faces \[0, 2\]"),
-        (TRI, np.array([[0, 1, 2], [1, 1, 3]]), "face 1 repeats a vertex"),
+        (TRI, np.array([[0, 1, 2], [1, 1, 3]]), "face 1 repeats a vertex.*repair_mesh"),
         (TRI[:, :2], TWO, r"shape \(n, 3\)"),
-        (np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [1, 1, 0]]), np.array([[0, 1, 2], [0, 1, 3]]),
-         "zero-area.*face 0"),
     ],
 )
 def test_bad_input_raises_specific_error(vertices, faces, match):
@@ -44,11 +42,71 @@ def test_bad_input_raises_specific_error(vertices, faces, match):
         js.Mesh(vertices, faces)
 
 
-def test_non_manifold_edge():
-    v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]])
-    f = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])  # edge (0, 1) has three faces
-    with pytest.raises(js.MeshError, match=r"non-manifold edge.*\(0, 1\).*3 faces \[0, 1, 2\]"):
-        js.Mesh(v, f)
+BOOK_V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]])
+BOOK_F = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])  # edge (0, 1) has three faces
+FLAT = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [1, 1, 0]])  # face [0, 1, 2] is collinear
+
+
+@pytest.mark.parametrize(
+    ("vertices", "faces", "match"),
+    [
+        (TRI, np.array([[0, 1, 2], [1, 3, 2], [2, 1, 0]]), r"duplicate faces: faces \[0, 2\]"),
+        (BOOK_V, BOOK_F, r"non-manifold edge.*\(0, 1\).*3 faces \[0, 1, 2\]"),
+        (np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [-1, 0, 0], [-1, -1, 0]]), np.array([[0, 1, 2], [0, 3, 4]]),
+         "non-manifold vertex.*vertex 0 joins 2 fans"),
+        (FLAT, np.array([[0, 1, 2], [0, 1, 3]]), "zero-area.*face 0"),
+    ],
+)
+def test_defects_warn_once_by_default_and_raise_when_strict(vertices, faces, match):
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        js.Mesh(vertices, faces)
+    messages = [str(w.message) for w in caught if issubclass(w.category, js.MeshWarning)]
+    # reported once; a duplicated face also makes its edges non-manifold (a second, different warning)
+    assert sum(bool(re.search(match, m)) for m in messages) == 1 and len(messages) <= 2
+    with pytest.raises(js.MeshError, match=match):
+        js.Mesh(vertices, faces, strict=True)
+
+
+def test_degenerate_flags():
+    with pytest.raises(js.MeshError, match="zero-area.*allow_degenerate=True"):
+        js.Mesh(FLAT, np.array([[0, 1, 2], [0, 1, 3]]), allow_degenerate=False)
+    with pytest.warns(js.MeshWarning, match="zero-area"):  # allowed even when strict
+        js.Mesh(FLAT, np.array([[0, 1, 2], [0, 1, 3]]), strict=True, allow_degenerate=True)
+
+
+def test_non_manifold_edge_topology():
+    with pytest.warns(js.MeshWarning, match=r"1 non-manifold edge\(s\).*edge \(0, 1\) is shared by 3 faces"):
+        mesh = js.Mesh(BOOK_V, BOOK_F)
+    t = mesh.topology
+    e = int(np.flatnonzero((mesh.edges == [0, 1]).all(axis=1))[0])
+    assert t.edge_face_counts[e] == 3 and t.nonmanifold_edges.tolist() == [e]
+    np.testing.assert_array_equal(t.incident_faces(e), [0, 1, 2])
+    assert not mesh.is_manifold and mesh.has_boundary and mesh.n_components == 1
+    assert t.boundary_edges.size == 6 and mesh.euler_characteristic == 5 - 7 + 3
+    np.testing.assert_array_equal(js.boundary_vertices(t), [0, 1, 2, 3, 4])
+    for name in ("edge_faces", "edge_opposite"):
+        with pytest.raises(js.MeshError, match=r"needs a manifold mesh.*edge \(0, 1\) is shared by 3 faces"):
+            getattr(t, name)
+    with pytest.raises(js.MeshError, match="boundary loops are not defined: boundary vertex 0"):
+        _ = mesh.boundary_loops
+
+
+def test_bow_tie_boundary_loops_raise_naming_the_vertex():
+    v = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [-1, 0, 0], [-1, -1, 0]])
+    with pytest.warns(js.MeshWarning, match="non-manifold vertex"):
+        mesh = js.Mesh(v, np.array([[0, 1, 2], [0, 3, 4]]))
+    assert mesh.topology.nonmanifold_vertices.tolist() == [0] and mesh.topology.nonmanifold_edges.size == 0
+    with pytest.raises(js.MeshError, match=r"boundary vertex 0 has 2 incoming and 2 outgoing"):
+        _ = mesh.boundary_loops
+    assert (mesh.topology.edge_faces[:, 1] == -1).all()  # edge-manifold: the two-sided incidence is defined
+
+
+def test_orientation_check_names_the_edge():
+    flipped = js.Mesh(TRI, np.array([[0, 1, 2], [1, 2, 3]]))  # edge (1, 2) traversed 1 -> 2 by both faces
+    with pytest.raises(js.MeshError, match=r"consistently oriented.*edge \(1, 2\) in faces \[0, 1\]"):
+        flipped.topology.require_oriented("orientation_operators")
+    js.Mesh(TRI, TWO).topology.require_oriented("orientation_operators")  # consistent: no error
 
 
 def test_unreferenced_vertices_warn_and_can_be_removed():
@@ -64,9 +122,8 @@ def test_unreferenced_vertices_warn_and_can_be_removed():
 
 
 def test_degenerate_allowed_with_warning():
-    v = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [1, 1, 0]])
     with pytest.warns(js.MeshWarning, match="face 0"):
-        js.Mesh(v, np.array([[0, 1, 2], [0, 1, 3]]), allow_degenerate=True)
+        js.Mesh(FLAT, np.array([[0, 1, 2], [0, 1, 3]]), allow_degenerate=True)
 
 
 def test_mesh_inside_jit_needs_replace():

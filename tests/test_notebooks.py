@@ -18,14 +18,35 @@ BUILDERS = {
 }
 
 
+#: notebook -> assertions run in its kernel after it executed in quick mode: its headline figures, so that they
+#: cannot regress silently
+HEADLINES = {
+    "descriptors.ipynb": """
+assert float(info.residuals.max()) < 1e-8, info.residuals.max()
+assert bool(jnp.all(jnp.isfinite(g))) and float(jnp.abs(g).max()) > 0
+""",
+    "functional_maps.ipynb": """
+_fit, _zo = 1000 * errors["fitted"].mean(), 1000 * errors[list(maps)[2]].mean()
+assert _zo < _fit, ("refinement must lower the error", _fit, _zo)
+assert history[-1] < history[0], history
+_u, _l = 1000 * learned["uniform weights"].mean(), 1000 * learned["learned weights"].mean()
+assert _l < _u, ("learned weights must beat uniform ones on the held-out vertices", _u, _l)
+""",
+    "shape_optimisation.ipynb": """
+_e = res.history.metrics["eig_error"]
+assert _e[-1] < 0.5 * _e[0], ("the isospectral error must fall", _e[0], _e[-1])
+""",
+}
+
+
 def test_every_notebook_has_a_builder():
-    assert {p.name for p in NOTEBOOKS} == set(BUILDERS)
+    assert {p.name for p in NOTEBOOKS} == set(BUILDERS) == set(HEADLINES)
 
 
 @pytest.mark.parametrize("name", sorted(BUILDERS))
-def test_notebook_matches_its_builder(name):
+def test_notebook_matches_its_builder(name, oracle):
     """The committed notebook is its builder's output: edit the builder, then run it (python notebooks/<builder>)."""
-    nbformat = pytest.importorskip("nbformat")
+    nbformat = oracle("nbformat")
     module, attr = BUILDERS[name]
     spec = importlib.util.spec_from_file_location(module, NOTEBOOK_DIR / f"{module}.py")
     builder = importlib.util.module_from_spec(spec)
@@ -36,17 +57,18 @@ def test_notebook_matches_its_builder(name):
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_runs(path, monkeypatch):
-    nbformat = pytest.importorskip("nbformat")
-    nbclient = pytest.importorskip("nbclient")
-    pytest.importorskip("matplotlib")
+def test_notebook_runs(path, monkeypatch, oracle):
+    nbformat = oracle("nbformat")
+    nbclient = oracle("nbclient")
+    oracle("matplotlib")
     monkeypatch.setenv("JAXSPECTRAL_NB_QUICK", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(path, as_version=4)
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "commit notebooks without outputs"
+    nb.cells.append(nbformat.v4.new_code_cell(HEADLINES[path.name].strip()))
     resources = {"metadata": {"path": str(path.parent)}}
     client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources=resources)
     client.execute()
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
-    assert not errors
+    assert not errors, [f"{e.ename}: {e.evalue}" for e in errors]
     assert os.environ["JAXSPECTRAL_NB_QUICK"] == "1"

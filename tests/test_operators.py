@@ -30,8 +30,8 @@ def _random_rotation(seed: int) -> np.ndarray:
 # -- oracles ----------------------------------------------------------------------------------------------------
 
 
-def test_matches_libigl_on_cat(cat):
-    igl = pytest.importorskip("igl")
+def test_matches_libigl_on_cat(cat, oracle):
+    igl = oracle("igl")
     v = np.asarray(cat.vertices, dtype=np.float64)
     f = np.asarray(cat.faces, dtype=np.int64)
     C, Mv = js.laplacian(cat, mass="voronoi")
@@ -43,8 +43,8 @@ def test_matches_libigl_on_cat(cat):
     assert _rel(Mf.to_scipy(), igl.massmatrix(v, f, igl.MASSMATRIX_TYPE_FULL)) < 1e-10
 
 
-def test_fem_and_stiffness_match_gpytoolbox(lion):
-    gpy = pytest.importorskip("gpytoolbox")
+def test_fem_and_stiffness_match_gpytoolbox(lion, oracle):
+    gpy = oracle("gpytoolbox")
     v = np.asarray(lion.vertices, dtype=np.float64)
     f = np.asarray(lion.faces, dtype=np.int64)
     C, Mf = js.laplacian(lion, mass="fem")
@@ -52,8 +52,8 @@ def test_fem_and_stiffness_match_gpytoolbox(lion):
     assert _rel(Mf.to_scipy(), gpy.massmatrix(v, f, type="full")) < 1e-10
 
 
-def test_voronoi_obtuse_and_right_triangles():
-    igl = pytest.importorskip("igl")
+def test_voronoi_obtuse_and_right_triangles(oracle):
+    igl = oracle("igl")
     v = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [2.5, 0.3, 0], [0.5, -0.2, 0]])
     f = np.array([[0, 1, 2], [1, 3, 2], [0, 4, 1]])  # right, obtuse at 2? and obtuse at 4
     mesh = js.Mesh(v, f)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import jaxspectral as js
@@ -97,20 +98,30 @@ def test_regulariser_values(sphere):
     d = jnp.ones_like(v0)  # a translation is perfectly smooth
     C0, M0 = js.laplacian(sphere)
     assert float(jo.laplacian_smoothness(d, C0, M0)) < 1e-20
-    assert float(jo.cosine_decay(0, 100, 0.05)) == pytest.approx(1.0)
-    assert float(jo.cosine_decay(50, 100, 0.05)) == pytest.approx(0.05)
-    assert float(jo.cosine_decay(90, 100, 0.05)) == pytest.approx(0.05)
+    sched = jo.decay_schedule(100, 0.05)
+    assert float(sched(0)) == pytest.approx(1.0)
+    assert float(sched(50)) == pytest.approx(0.05)
+    assert float(sched(90)) == pytest.approx(0.05)
+    with pytest.deprecated_call():
+        assert float(jo.cosine_decay(25, 100, 0.05)) == float(sched(25))
 
 
-def test_adam_minimises_quadratic():
+def test_deprecated_adam_aliases_match_optax():
     x = jnp.array([3.0, -2.0])
-    state = jo.adam_init(x)
-    for _ in range(300):
-        upd, state = jo.adam_update(2 * x, state, 0.05)
-        x = x + upd
-    assert float(jnp.max(jnp.abs(x))) < 0.05
+    opt = optax.adam(0.05)
+    ref_state = opt.init(x)
+    with pytest.deprecated_call():
+        state = jo.adam_init(x)
+    y = x
+    for _ in range(5):
+        with pytest.deprecated_call():
+            upd, state = jo.adam_update(2 * x, state, 0.05)
+        ref, ref_state = opt.update(2 * y, ref_state)
+        np.testing.assert_allclose(upd, ref, rtol=1e-12)
+        x, y = x + upd, y + ref
     x32 = jnp.ones(2, jnp.float32)  # float32 parameters stay float32 under x64 (no recompilation of a step)
-    upd, _ = jo.adam_update(x32, jo.adam_init(x32), jnp.asarray(0.1, jnp.float32))
+    with pytest.deprecated_call():
+        upd, _ = jo.adam_update(x32, jo.adam_init(x32), jnp.asarray(0.1, jnp.float32))
     assert upd.dtype == jnp.float32
 
 
@@ -255,3 +266,93 @@ def test_lobpcg_on_a_small_mesh_uses_the_clamped_block(sphere):
     target = js.spectrum(sphere.replace(vertices=sphere.vertices * 1.1), 6, method="dense")[0]
     res = jo.isospectralize(sphere, target, 5, 3, method="lobpcg")
     assert res.history.converged.all() and res.history.loss.shape == (3,)
+
+
+def _eigenvalue_loss_fn(target, k):
+    def loss_fn(v, evals, evecs, decay):
+        e = jo.eigenvalue_loss(evals[1 : k + 1], target[1 : k + 1], relative=True)
+        return 1e3 * e, {"eig_error": jo.eigenvalue_error(evals[1 : k + 1], target[1 : k + 1])}
+
+    return loss_fn
+
+
+def test_optax_chain_runs_under_one_compilation(sphere):
+    """Any optax transformation (here clipping then Lion) through optimize_shape's jitted step: one compilation
+    for the whole run, preconditioner refreshes and a second driver call included."""
+    k = 5
+    target = js.spectrum(sphere.replace(vertices=sphere.vertices * 1.1), k + 1, method="dense")[0]
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.lion(2e-3))
+    compiles = []
+
+    def count(name, *args, **kwargs):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(count)
+    try:
+        res = jo.optimize_shape(sphere, _eigenvalue_loss_fn(target, k), 12, k=k, optimizer=opt, method="lobpcg",
+                                precond_every=4)
+        warm = len(compiles)
+        so = jo.ShapeOptimizer(sphere, _eigenvalue_loss_fn(target, k), k=k, optimizer=opt, method="lobpcg")
+        step = jax.jit(so.step)
+        state = so.init()
+        for i in range(4):
+            if i == 2:
+                state = so.refresh(state)
+            state, info = step(state, 0.5)
+        assert step._cache_size() == 1
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)
+    err = res.history.metrics["eig_error"]
+    assert err[-1] < err[0]
+    assert res.history.mesh_quality["n_flipped"].max() == 0
+    assert warm > 0 and len(compiles) - warm <= 3  # the user loop: its step (one) and its host helpers only
+    np.testing.assert_allclose(res.history.mesh_quality["min_quality"][0],
+                               js.mesh_quality(sphere.vertices, sphere.faces)["min_quality"], rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_default_optimizer_is_adam(sphere):
+    """optimizer=None is optax.adam(lr): the same trajectory as passing it explicitly."""
+    k = 4
+    target = js.spectrum(sphere.replace(vertices=sphere.vertices * 1.1), k + 1, method="dense")[0]
+    kw = dict(k=k, lr=1e-2, method="dense")
+    a = jo.optimize_shape(sphere, _eigenvalue_loss_fn(target, k), 5, **kw)
+    b = jo.optimize_shape(sphere, _eigenvalue_loss_fn(target, k), 5, optimizer=optax.adam(1e-2), **kw)
+    np.testing.assert_array_equal(a.history.loss, b.history.loss)
+    np.testing.assert_array_equal(a.mesh.vertices, b.mesh.vertices)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_user_loop_init_step(dtype, sphere):
+    """init / step in a user's own loop under jit, with large steps; float32 and float64."""
+    mesh = sphere.replace(vertices=sphere.vertices.astype(dtype))
+    k = 4
+    target = js.spectrum(sphere.replace(vertices=sphere.vertices * 1.1), k + 1, method="dense")[0]
+    so = jo.ShapeOptimizer(mesh, _eigenvalue_loss_fn(target.astype(dtype), k), k=k, method="dense",
+                           parameterization="large_steps", optimizer=optax.adam(1e-2), large_steps_lambda=2.0)
+    state = so.init()
+    np.testing.assert_allclose(so.vertices(state), mesh.vertices, atol=1e-5 if dtype == jnp.float32 else 1e-12)
+    step = jax.jit(so.step)
+    losses = []
+    for _ in range(6):
+        state, info = step(state)
+        losses.append(float(info.loss))
+    assert step._cache_size() == 1
+    assert state.params.dtype == dtype and so.vertices(state).dtype == dtype
+    assert losses[-1] < losses[0] and int(state.count) == 6
+    assert int(info.n_flipped) == 0 and 0 < float(info.min_quality) <= 1
+
+
+def test_large_steps_keeps_planar_and_fixed_vertices():
+    sq = js.shapes.square(6)
+    k = 4
+    target = js.spectrum(sq.replace(vertices=sq.vertices * jnp.array([[1.2, 0.85, 1.0]])), k + 1, method="dense")[0]
+    fixed = np.array([0, 5])
+    res = jo.optimize_shape(sq, _eigenvalue_loss_fn(target, k), 8, k=k, method="dense", fixed=fixed,
+                            parameterization="large_steps", large_steps_laplacian="cotangent", lr=0.05)
+    assert float(jnp.max(jnp.abs(res.mesh.vertices[:, 2]))) == 0.0
+    np.testing.assert_array_equal(res.mesh.vertices[fixed], sq.vertices[fixed])
+    assert res.history.metrics["eig_error"][-1] < res.history.metrics["eig_error"][0]
+    with pytest.raises(ValueError, match="parameterization"):
+        jo.optimize_shape(sq, _eigenvalue_loss_fn(target, k), 1, k=k, parameterization="sobolev")

@@ -3,12 +3,19 @@ cumulative fractions of :func:`jaxspectral.cumulative_error_curve`."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 import jaxspectral as js
 
-mpl = pytest.importorskip("matplotlib")
+try:
+    import matplotlib as mpl
+except ImportError:  # in the test extra: a failure in CI (as conftest.import_oracle), a skip elsewhere
+    if os.environ.get("CI", "").strip().lower() in ("1", "true", "yes"):
+        raise
+    pytest.skip("matplotlib is not installed (it is in the test extra)", allow_module_level=True)
 mpl.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
@@ -96,3 +103,56 @@ def test_plot_error_curves():
         jsp.plot_error_curves({})
     with pytest.raises(ValueError, match="1-D"):
         jsp.plot_error_curves({"x": np.zeros((3, 2))})
+
+
+# -- interactive views (plotly) --------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def go(oracle):
+    oracle("plotly")
+    import plotly.graph_objects as go
+
+    return go
+
+
+def test_view_mesh_scalar_field_and_colours(go):
+    mesh = js.shapes.ellipsoid(2)
+    field = np.asarray(mesh.vertices[:, 2])
+    fig = jsp.view_mesh(mesh, field, cmap="magma", title="z")
+    (trace,) = fig.data
+    assert isinstance(trace, go.Mesh3d)
+    np.testing.assert_array_equal(np.c_[trace.i, trace.j, trace.k], np.asarray(mesh.faces))
+    np.testing.assert_allclose(trace.z, np.asarray(mesh.vertices[:, 2]), atol=1e-5)
+    np.testing.assert_allclose(trace.intensity, field, atol=1e-6)
+    assert trace.intensitymode == "vertex" and fig.layout.scene.aspectmode == "data"
+    rgb = jsp.view_mesh(mesh, jsp.coordinate_colors(mesh)).data[0]
+    assert len(rgb.vertexcolor) == mesh.n_vertices and rgb.intensity is None
+    y_up = jsp.view_mesh(mesh, up="y").data[0]
+    np.testing.assert_allclose(y_up.z, np.asarray(mesh.vertices[:, 1]), atol=1e-5)  # y drawn upwards
+    with pytest.raises(ValueError, match="entries for a mesh"):
+        jsp.view_mesh(mesh, field[:-1])
+
+
+def test_view_points(go):
+    pts = np.random.default_rng(0).standard_normal((50, 3))
+    fig = jsp.view_points(pts, pts[:, 0])
+    (trace,) = fig.data
+    assert isinstance(trace, go.Scatter3d) and trace.mode == "markers"
+    np.testing.assert_allclose(trace.marker.color, pts[:, 0])
+    with pytest.raises(ValueError, match=r"\(n, 3\)"):
+        jsp.view_points(pts[:, :2])
+
+
+def test_view_map_transfers_colours_through_the_map(go):
+    m1, m2 = js.shapes.icosphere(2), js.shapes.icosphere(1)
+    p2p = np.random.default_rng(1).integers(0, m1.n_vertices, m2.n_vertices)
+    fig = jsp.view_map(m1, m2, p2p, titles=("A", "B"))
+    assert len(fig.data) == 2 and fig.data[0].scene == "scene" and fig.data[1].scene == "scene2"
+    c1 = jsp.coordinate_colors(m1)
+    expected = [f"rgb({r},{g},{b})" for r, g, b in np.round(255 * c1[p2p]).astype(int)]
+    assert list(fig.data[1].vertexcolor) == expected
+    html = fig.to_html(include_plotlyjs=False, full_html=False)
+    assert "scene2" in html and "mesh3d" in html
+    with pytest.raises(ValueError, match="mesh 2 has"):
+        jsp.view_map(m1, m2, p2p[:-1])

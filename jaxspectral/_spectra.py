@@ -1,0 +1,62 @@
+"""Spectrum helpers of the eigen layer: eigenpairs of the operators of :mod:`jaxspectral._operators`.
+
+Layering: ``_operators`` (matrices) <- ``_eigsh`` (eigensolvers) <- this module. The operator layer imports
+nothing from here or from ``_eigsh``, so new operator families never create an import cycle.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from jaxtyping import Array, Float
+
+from ._eigsh import eigsh
+from ._mesh import Mesh
+from ._operators import MassType, dirichlet_laplacian, lift_interior
+
+__all__ = ["dirichlet_spectrum"]
+
+# the methods of jaxspectral.eigsh (its own ``Method`` annotation, restated here for the signature)
+Method = Literal["auto", "dense", "shift_invert", "lobpcg"]
+
+
+def dirichlet_spectrum(
+    mesh: Mesh, k: int, mass: MassType = "lumped", method: Method = "auto", *, lift: bool = True, **kwargs: Any
+) -> tuple[Float[Array, " k"], Float[Array, "n k"]]:
+    r"""The ``k`` smallest Dirichlet eigenpairs (``phi = 0`` on the boundary).
+
+    :func:`~jaxspectral.dirichlet_laplacian`, then :func:`jaxspectral.eigsh`, then
+    :func:`~jaxspectral.lift_interior`.
+
+    Parameters
+    ----------
+    mesh : Mesh
+        A mesh with boundary (differentiable with respect to ``mesh.vertices``, boundary vertices included).
+    k : int
+        Number of pairs, ``1 <= k < q`` (interior vertices). There is no zero eigenvalue: ``evals[0] > 0``.
+    mass, method
+        As :func:`jaxspectral.spectrum`; ``method="auto"`` decides on the interior size ``q``.
+    lift : bool
+        Return eigenvectors on all ``n`` vertices (zeros on the boundary and unreferenced vertices); else on the
+        ``q`` interior vertices, ordered as :func:`~jaxspectral.interior_vertices`.
+    **kwargs
+        Passed to :func:`jaxspectral.eigsh` (``vjp``, ``tol``, ``return_info``, ...).
+
+    Returns
+    -------
+    evals : (k,) ascending. evecs : (n, k) (``lift=True``) or (q, k); ``evecs.T @ M @ evecs == I`` for the
+    full lumped/voronoi mass ``M`` (for the restricted one in every case). With ``return_info=True`` the
+    :class:`~jaxspectral.EigshInfo` follows.
+
+    Examples
+    --------
+    >>> import jaxspectral as js
+    >>> evals, evecs = js.dirichlet_spectrum(js.shapes.square(16), 3, method="dense")
+    >>> [round(float(x) / 9.8696, 2) for x in evals]  # unit square: pi^2 (a^2 + b^2), a, b >= 1
+    [1.99, 4.95, 4.95]
+    """
+    C, M, interior = dirichlet_laplacian(mesh, mass=mass)
+    out = eigsh(C, M, k, method, **kwargs)
+    if not lift:
+        return out
+    return (out[0], lift_interior(out[1], interior, mesh.n_vertices), *out[2:])
