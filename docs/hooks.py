@@ -30,7 +30,7 @@ SUBMODULES = ("shapes", "datasets", "plot")
 PROTOCOL_METHODS = {"tree_flatten", "tree_unflatten"}
 #: public constants whose module has no docstring for them yet, described on their API page instead
 #: (jaxspectral/_eigsh.py is being edited elsewhere; its docstring belongs there)
-DESCRIBED_ON_PAGE = {"jaxspectral.DENSE_MAX_N"}
+DESCRIBED_ON_PAGE: set[str] = set()  # public names documented in page text instead of a docstring
 
 
 # -- configuration ---------------------------------------------------------------------------------------------------

@@ -39,8 +39,8 @@ __all__ = [
 ]
 
 Method = Literal["auto", "dense", "shift_invert", "lobpcg"]
-#: ``method="auto"`` uses the dense solver up to this many vertices.
 DENSE_MAX_N = 1500
+"""``method="auto"`` uses the dense solver (full ``eigh``) up to this many vertices, shift-invert or LOBPCG above."""
 
 
 class EigshInfo(NamedTuple):

@@ -416,7 +416,7 @@ def _mesh_trace(mesh: Mesh, values: Any, *, cmap: str, vmin: float | None, vmax:
 
 
 _SCENE = {"aspectmode": "data", "xaxis": {"visible": False}, "yaxis": {"visible": False},
-          "zaxis": {"visible": False}, "camera": {"eye": {"x": 1.25, "y": -1.25, "z": 0.6}}}
+          "zaxis": {"visible": False}, "camera": {"eye": {"x": 1.9, "y": -1.9, "z": 0.9}}}
 
 
 def view_mesh(

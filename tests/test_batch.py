@@ -66,6 +66,38 @@ def test_sharded_single_device(family):
     np.testing.assert_allclose(w, jb.batch_spectrum(mesh, V, 5)[0], rtol=1e-12)
 
 
+def test_sharded_second_call_compiles_nothing(family):
+    """The shard_map program is cached per options and shapes (it was rebuilt from new closures, and recompiled,
+    on every call); the padding and host assembly compile nothing the second time either."""
+    mesh, V = family
+    jb.sharded_spectrum(mesh, V, 5)
+    V2 = V * 1.01
+    compiles = []
+
+    def listener(name, _duration, **_kw):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        w2, _ = jb.sharded_spectrum(mesh, V2, 5)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert compiles == []
+    np.testing.assert_allclose(w2, jb.batch_spectrum(mesh, V2, 5)[0], rtol=1e-12, atol=1e-12)
+
+
+def test_sharded_throw_defaults_to_eigsh(family):
+    """A batch member that cannot converge (NaN positions) raises by default, naming it; throw=False returns the
+    info instead."""
+    mesh, V = family
+    bad = V.at[1, 0, 0].set(jnp.nan)
+    with pytest.raises(RuntimeError, match=r"batch members \[1\]"):
+        jb.sharded_spectrum(mesh, bad, 5)
+    _, _, info = jb.sharded_spectrum(mesh, bad, 5, throw=False, return_info=True)
+    assert np.asarray(info.converged).all(axis=1).tolist() == [True, False, True]
+
+
 def test_sharded_two_cpu_devices():
     code = textwrap.dedent("""
         import jax
@@ -84,6 +116,13 @@ def test_sharded_two_cpu_devices():
             w = w5
             ref = np.stack([np.asarray(js.spectrum(m.replace(vertices=V[b]), 6, method=method)[0]) for b in range(5)])
             np.testing.assert_allclose(np.asarray(w), ref, rtol=1e-8, atol=1e-9)
+            V2 = V * 1.01
+            compiles = []
+            listener = lambda name, d, **kw: compiles.append(name) if name.endswith("backend_compile_duration") else None
+            jax.monitoring.register_event_duration_secs_listener(listener)
+            jb.sharded_spectrum(m, V2, 6, method=method)  # second call, same shapes: cached program
+            jax.monitoring.unregister_event_duration_listener(listener)
+            assert compiles == [], compiles
         print("OK")
     """)
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAX_PLATFORMS": "cpu",

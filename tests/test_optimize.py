@@ -133,7 +133,8 @@ def test_isospectralize_reduces_loss(method):
     target_mesh = src.replace(vertices=src.vertices * jnp.array([[1.15, 1.0, 0.9]]))
     target = js.spectrum(target_mesh, 11, method="dense")[0]
     seen = []
-    res = jo.isospectralize(src, target, 10, 25, method=method, callback=lambda i, r: seen.append(r["loss"]))
+    # k = 8 non-zero eigenvalues: 9 pairs end the sphere's l = 2 cluster (k = 10 cut l = 3: no gradient at step 0)
+    res = jo.isospectralize(src, target, 8, 25, method=method, callback=lambda i, r: seen.append(r["loss"]))
     err = res.history.metrics["eig_error"]
     assert res.history.loss.shape == (25,) == err.shape and len(seen) == 25
     assert err[-1] < 0.5 * err[0]
