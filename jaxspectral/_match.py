@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 from functools import lru_cache, partial
 from typing import Any, Literal, NamedTuple
 
@@ -15,6 +16,7 @@ from . import _match_numpy as _numpy
 from ._conversions import fmap_to_p2p
 from ._descriptors import _signature_set, normalize_descriptors
 from ._eigsh import eigsh
+from ._errors import MeshError, MeshWarning
 from ._fmaps import (
     _WEIGHT_NAMES,
     FmapData,
@@ -170,7 +172,9 @@ def match(
     landmarks : (p, 2) int, optional
         Pairs ``(vertex on mesh1, vertex on mesh2)``; a (p,) array means the same indices on both.
     weights : (w_descr, w_lap, w_comm[, w_orient])
-        Relative weights (only ratios matter); ``w_orient = 0`` drops the orientation term.
+        Relative weights (only ratios matter); ``w_orient = 0`` drops the orientation term. It is also dropped,
+        with a :class:`jaxspectral.MeshWarning` naming the edge, when a mesh is not a consistently oriented
+        edge-manifold (non-manifold edges, flipped faces: the orientation is undefined there).
     solver : {"closed_form", "lbfgs"}
         Exact Cholesky solve of the quadratic energy (default) or optimistix L-BFGS on it.
     oversample : float
@@ -233,6 +237,17 @@ def match(
                          f"scale); got {weights}")
     if descriptor not in ("wks", "hks"):
         raise ValueError(f"unknown descriptor {descriptor!r}; expected 'wks' or 'hks'")
+    if weights[3] > 0:
+        # the orientation term needs consistently oriented edge-manifolds; on other meshes (dirty scans, non-manifold
+        # edges) it is undefined: drop it with a warning rather than refuse the pair
+        for mesh, name in ((mesh1, "mesh1"), (mesh2, "mesh2")):
+            try:
+                mesh.topology.require_oriented("the orientation term")
+            except MeshError as err:
+                warnings.warn(f"match: {name}: {err}. The orientation term is dropped (w_orient = 0); pass "
+                              "weights=(1.0, 1e-2, 1e-1, 0.0) to silence this", MeshWarning, stacklevel=2)
+                weights = weights[:3] + (0.0,)
+                break
     if engine == "auto":
         engine = "numpy" if jax.default_backend() == "cpu" and solver == "closed_form" else "jax"
     if engine not in ("jax", "numpy"):

@@ -118,7 +118,9 @@ def test_sharded_two_cpu_devices():
             np.testing.assert_allclose(np.asarray(w), ref, rtol=1e-8, atol=1e-9)
             V2 = V * 1.01
             compiles = []
-            listener = lambda name, d, **kw: compiles.append(name) if name.endswith("backend_compile_duration") else None
+            def listener(name, d, **kw):
+                if name.endswith("backend_compile_duration"):
+                    compiles.append(name)
             jax.monitoring.register_event_duration_secs_listener(listener)
             jb.sharded_spectrum(m, V2, 6, method=method)  # second call, same shapes: cached program
             jax.monitoring.unregister_event_duration_listener(listener)

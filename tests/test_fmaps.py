@@ -617,3 +617,22 @@ def test_match_engine_choice():
         js.match(m1, m2, engine="torch")
     with pytest.raises(ValueError, match="closed form only"):
         js.match(m1, m2, engine="numpy", solver="lbfgs")
+
+
+def test_match_on_a_non_manifold_mesh_drops_the_orientation_term():
+    """A fin (a third face on one edge) makes the orientation term undefined: match warns, names the edge, and runs
+    without it, as with ``w_orient = 0`` given explicitly."""
+    base = js.shapes.icosphere(3)
+    v = np.asarray(base.vertices)
+    f = np.asarray(base.faces)
+    a, b = f[0, 0], f[0, 1]
+    fin_v = np.vstack([v, 0.5 * (v[a] + v[b]) * 1.3])
+    fin_f = np.vstack([f, [[a, b, len(v)]]])
+    with pytest.warns(js.MeshWarning, match="non-manifold"):
+        m1 = js.Mesh(fin_v, fin_f)
+    m2 = js.Mesh(v * np.array([1.2, 1.0, 0.9]), f)
+    with pytest.warns(js.MeshWarning, match=r"orientation term is dropped"):
+        res = js.match(m1, m2)
+    ref = js.match(m1, m2, weights=(1.0, 1e-2, 1e-1, 0.0))
+    np.testing.assert_array_equal(res.p2p_21, ref.p2p_21)
+    assert res.p2p_21.shape == (m2.n_vertices,)
