@@ -23,7 +23,8 @@ from ._eigvjp import GradientWarning, attach_vjp, cut_cluster
 from ._factor import factorize_spd
 from ._lobpcg import as_pytree_callable, block_size, lobpcg
 from ._mesh import Mesh
-from ._operators import MassType, laplacian
+from ._operators import LaplacianKind, MassType, laplacian
+from ._robust import IntrinsicTriangulation
 from ._sparse import SparsityPattern, SymmetricSparse
 
 __all__ = [
@@ -405,12 +406,14 @@ def eigsh(
         Convergence tolerance on :func:`relative_residuals` (default 1e-9 float64, 1e-2 float32: the float32
         round-off floor of the residual is about ``eps lambda_max(M^-1 C) / lambda_i``, 3e-3 to 7e-3 for LOBPCG on a
         7k-vertex scan, where eigenvalues are then within ~1e-4 relative).
-    maxiter, preconditioner, guard
-        LOBPCG controls: iteration cap; a preconditioner approximating ``(C + s M)^{-1}`` (pytree callable on
-        (n, b) blocks; default: host factorisation on CPU, AMG V-cycle on accelerators); guard vectors
-        (default ``max(10, k // 5)``, fewer when ``3 (k + guard) > n``). A preconditioner holding a host factor
-        (:class:`jaxspectral.FactorizedPreconditioner`) must stay alive until the backward pass has run: the
-        exact VJP reuses it.
+    maxiter : int
+        LOBPCG iteration cap.
+    preconditioner : pytree callable, optional
+        LOBPCG preconditioner approximating ``(C + s M)^{-1}`` on (n, b) blocks (default: host factorisation on
+        CPU, AMG V-cycle on accelerators). One holding a host factor (:class:`jaxspectral.FactorizedPreconditioner`)
+        must stay alive until the backward pass has run: the exact VJP reuses it.
+    guard : int, optional
+        LOBPCG guard vectors (default ``max(10, k // 5)``, fewer when ``3 (k + guard) > n``).
     vjp : {"exact", "truncated"}
         Eigenvector cotangents with the out-of-subspace term solved (projected CG) or dropped.
     gap : float, optional
@@ -428,9 +431,13 @@ def eigsh(
 
     Returns
     -------
-    evals : (k,) ascending. evecs : (n, k), ``evecs.T @ mass @ evecs == I``; each column's entry of largest
-    magnitude is positive (ties within 0.1% go to the lowest vertex index; within a repeated eigenvalue the basis
-    is arbitrary).
+    evals : (k,) array
+        Eigenvalues, ascending.
+    evecs : (n, k) array
+        ``evecs.T @ mass @ evecs == I``; each column's entry of largest magnitude is positive (ties within 0.1% go
+        to the lowest vertex index; within a repeated eigenvalue the basis is arbitrary).
+    info : EigshInfo
+        Only with ``return_info=True``.
 
     Notes
     -----
@@ -562,11 +569,21 @@ def default_preconditioner(C: SymmetricSparse, M: SymmetricSparse, shift=None):
 
 
 def spectrum(
-    mesh: Mesh, k: int, mass: MassType = "lumped", method: Method = "auto", **kwargs: Any
+    mesh: Mesh,
+    k: int,
+    mass: MassType = "lumped",
+    method: Method = "auto",
+    *,
+    kind: LaplacianKind = "cotan",
+    mollify_factor: float = 1e-5,
+    triangulation: IntrinsicTriangulation | None = None,
+    **kwargs: Any,
 ) -> tuple[Float[Array, " k"], Float[Array, "n k"]]:
     """The ``k`` smallest Laplace-Beltrami eigenpairs of a mesh: :func:`laplacian` then :func:`eigsh`.
 
-    Differentiable with respect to ``mesh.vertices``; keyword arguments go to :func:`eigsh`.
+    Differentiable with respect to ``mesh.vertices``; ``kind``, ``mollify_factor`` and ``triangulation`` go to
+    :func:`laplacian` (``kind="robust"`` for non-manifold meshes; inside ``grad``/``jit`` the intrinsic kinds need
+    a ``triangulation`` from :func:`intrinsic_triangulation`), other keyword arguments to :func:`eigsh`.
 
     Examples
     --------
@@ -575,7 +592,7 @@ def spectrum(
     >>> evecs.shape
     (642, 9)
     """
-    C, M = laplacian(mesh, mass=mass)
+    C, M = laplacian(mesh, mass=mass, kind=kind, mollify_factor=mollify_factor, triangulation=triangulation)
     return eigsh(C, M, k, method, **kwargs)
 
 
