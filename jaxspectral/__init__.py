@@ -134,6 +134,8 @@ from ._refine import zoomout_k2 as zoomout_k2
 from ._refine import zoomout_lowpass_weights as zoomout_lowpass_weights
 from ._repair import RepairResult as RepairResult
 from ._repair import repair_mesh as repair_mesh
+from ._robust import IntrinsicTriangulation as IntrinsicTriangulation
+from ._robust import intrinsic_triangulation as intrinsic_triangulation
 from ._sparse import SparsityPattern as SparsityPattern
 from ._sparse import SymmetricSparse as SymmetricSparse
 from ._spectra import dirichlet_spectrum as dirichlet_spectrum

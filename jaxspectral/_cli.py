@@ -55,7 +55,8 @@ def _spectrum(args) -> int:
     if not mesh.topology.referenced.all():  # zero mass, no spectrum: solve on the used vertices, rows kept below
         mesh, kept = mesh.remove_unreferenced()
     t0 = time.perf_counter()
-    evals, evecs, info = js.spectrum(mesh, args.k, mass=args.mass, method=args.method, return_info=True)
+    evals, evecs, info = js.spectrum(mesh, args.k, mass=args.mass, method=args.method, kind=args.laplacian,
+                                     return_info=True)
     evals = np.asarray(evals)
     evecs = np.asarray(evecs)
     dt = time.perf_counter() - t0
@@ -65,7 +66,8 @@ def _spectrum(args) -> int:
         lifted = np.zeros((n_all, evecs.shape[1]), evecs.dtype)
         lifted[kept] = evecs
         evecs = lifted
-    print(f"# first {args.k} eigenvalues of C phi = lambda M phi (mass={args.mass}, method={args.method}, "
+    print(f"# first {args.k} eigenvalues of C phi = lambda M phi (laplacian={args.laplacian}, mass={args.mass}, "
+          f"method={args.method}, "
           f"{args.dtype}), max relative residual {float(np.max(np.asarray(info.residuals))):.2e}, {dt:.2f} s")
     for i, lam in enumerate(evals):
         print(f"{i:4d}  {lam:.12g}")
@@ -306,6 +308,10 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--shape", choices=NAMES, help="built-in shape instead of a file")
     sp.add_argument("--resolution", type=int, default=None, help="resolution of the built-in shape")
     sp.add_argument("-k", type=int, default=10, help="number of eigenvalues (default 10)")
+    sp.add_argument("--laplacian", choices=["cotan", "intrinsic_delaunay", "robust"], default="cotan",
+                    help="cotangent Laplacian of the faces as given (default), of their intrinsic Delaunay "
+                    "triangulation (libigl's), or robust: Sharp & Crane's tufted intrinsic Delaunay Laplacian "
+                    "(robust_laplacian's, with mollification 1e-5; any mesh, non-manifold included)")
     sp.add_argument("--mass", choices=["lumped", "voronoi", "fem"], default="lumped")
     sp.add_argument("--method", choices=["auto", "dense", "shift_invert", "lobpcg"], default="auto")
     sp.add_argument("--dtype", choices=["float64", "float32"], default="float64")

@@ -25,7 +25,7 @@ try:  # optional: a self-contained wheel bundling CHOLMOD
 except ImportError:  # pragma: no cover - exercised only where the wheel is missing
     _cholespy = None
 
-__all__ = ["HostFactor", "factorize_spd", "cholmod_available"]
+__all__ = ["HostFactor", "factorize_spd", "cholmod_available", "solve_by_handle"]
 
 _LIVE: weakref.WeakSet[HostFactor] = weakref.WeakSet()
 
@@ -119,3 +119,18 @@ def factorize_spd(a: scipy.sparse.spmatrix, method: str = "auto") -> HostFactor:
             raise
         return _superlu(a)
     return HostFactor("cholmod", n, impl)
+
+
+def solve_by_handle(handle: np.ndarray, b: np.ndarray, lookup) -> np.ndarray:
+    """Host side of a ``pure_callback`` solve with registered factors: ``lookup(key) -> HostFactor`` (raising a
+    clear error for a released key) solves ``b[idx]`` for every ``idx`` of the broadcast batch of ``handle`` (...)
+    and ``b`` (..., n, c) (``vmap_method="broadcast_all"``)."""
+    handle = np.asarray(handle)
+    b = np.asarray(b)
+    batch = np.broadcast_shapes(handle.shape, b.shape[:-2])
+    handle = np.broadcast_to(handle, batch)
+    b = np.broadcast_to(b, batch + b.shape[-2:])
+    out = np.empty(b.shape, b.dtype)
+    for idx in np.ndindex(*batch):
+        out[idx] = lookup(int(handle[idx])).solve(b[idx]).astype(b.dtype, copy=False)
+    return out

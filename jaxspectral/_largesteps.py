@@ -46,7 +46,7 @@ import numpy as np
 import optax
 from jaxtyping import Array, Float, Int
 
-from ._factor import HostFactor, factorize_spd
+from ._factor import HostFactor, factorize_spd, solve_by_handle
 from ._mesh import Mesh
 from ._operators import laplacian
 from ._sparse import SparsityPattern, SymmetricSparse
@@ -180,23 +180,18 @@ def _release(handle: int) -> None:
                 del _BY_DIGEST[key]
 
 
+def _lookup(key: int) -> HostFactor:
+    with _LOCK:
+        factor = _FACTORS.get(key)
+    if factor is None:
+        raise RuntimeError(f"DifferentialSystem: factor {key} was released (the DifferentialSystem returned by "
+                           "DifferentialSystem.build was garbage collected); keep that object alive")
+    return factor
+
+
 def _solve_host(handle: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``A^{-1} b`` on the host; ``handle`` (...) and ``b`` (..., n, c) broadcast (``vmap``)."""
-    handle = np.asarray(handle)
-    b = np.asarray(b)
-    batch = np.broadcast_shapes(handle.shape, b.shape[:-2])
-    handle = np.broadcast_to(handle, batch)
-    b = np.broadcast_to(b, batch + b.shape[-2:])
-    out = np.empty(b.shape, b.dtype)
-    for idx in np.ndindex(*batch):
-        key = int(handle[idx])
-        with _LOCK:
-            factor = _FACTORS.get(key)
-        if factor is None:
-            raise RuntimeError(f"DifferentialSystem: factor {key} was released (the DifferentialSystem returned by "
-                               "DifferentialSystem.build was garbage collected); keep that object alive")
-        out[idx] = factor.solve(b[idx]).astype(b.dtype, copy=False)
-    return out
+    return solve_by_handle(handle, b, _lookup)
 
 
 def _callback_solve(handle: Array, b: Array) -> Array:

@@ -15,6 +15,9 @@ boundary) and :func:`jaxspectral.dirichlet_spectrum` (eigen layer, ``_spectra.py
 :func:`jaxspectral.eigsh`. The interior entries depend on the boundary positions (cotangents of the faces
 touching the boundary), and gradients reach them.
 
+Intrinsic kinds: ``laplacian(mesh, kind="intrinsic_delaunay" | "robust")`` delegates to ``_robust.py`` (operator
+layer too; it builds on this module's helpers, so this module imports it inside :func:`laplacian`).
+
 This module is the operator layer: it imports nothing from the eigensolvers (``_eigsh``, ``_spectra``), which
 import it.
 """
@@ -23,7 +26,7 @@ from __future__ import annotations
 
 from functools import partial
 from types import ModuleType
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import jax
 import jax.numpy as jnp
@@ -44,8 +47,12 @@ from ._mesh import Mesh
 from ._sparse import SparsityPattern, SymmetricSparse
 from ._topology import Topology
 
+if TYPE_CHECKING:
+    from ._robust import IntrinsicTriangulation
+
 __all__ = [
     "MassType",
+    "LaplacianKind",
     "edge_pattern",
     "cotangent_weights",
     "stiffness_from_squared_lengths",
@@ -64,6 +71,8 @@ __all__ = [
 
 MassType = Literal["lumped", "voronoi", "fem"]
 _MASS_TYPES = ("lumped", "voronoi", "fem")
+LaplacianKind = Literal["cotan", "intrinsic_delaunay", "robust"]
+_LAPLACIAN_KINDS = ("cotan", "intrinsic_delaunay", "robust")
 
 
 def edge_pattern(topology: Topology) -> SparsityPattern:
@@ -189,20 +198,57 @@ def mass_matrix(vertices: Float[Array, "n 3"], topology: Topology, kind: MassTyp
 
 
 @partial(jax.jit, static_argnames=("mass",))
-def laplacian(mesh: Mesh, mass: MassType = "lumped") -> tuple[SymmetricSparse, SymmetricSparse]:
-    r"""Cotangent stiffness and mass matrices of a triangle mesh.
+def _cotan_laplacian(mesh: Mesh, mass: MassType) -> tuple[SymmetricSparse, SymmetricSparse]:
+    topo = mesh.topology
+    l2 = squared_edge_lengths(mesh.vertices, _faces(topo))
+    return stiffness_from_squared_lengths(l2, topo), mass_from_squared_lengths(l2, topo, mass)
+
+
+def laplacian(
+    mesh: Mesh,
+    mass: MassType = "lumped",
+    kind: LaplacianKind = "cotan",
+    mollify_factor: float = 1e-5,
+    triangulation: IntrinsicTriangulation | None = None,
+) -> tuple[SymmetricSparse, SymmetricSparse]:
+    r"""Stiffness and mass matrices of a triangle mesh: cotangent, intrinsic Delaunay or robust.
 
     Parameters
     ----------
     mesh : Mesh
         Vertices (n, 3) float32/float64 (differentiable) and faces (m, 3).
     mass : {"lumped", "voronoi", "fem"}
-        Barycentric lumped, mixed Voronoi (Meyer et al. 2002) or consistent FEM mass.
+        Barycentric lumped, mixed Voronoi (Meyer et al. 2002) or consistent FEM mass (on the intrinsic faces for
+        the intrinsic kinds).
+    kind : {"cotan", "intrinsic_delaunay", "robust"}
+        ``"cotan"`` (default): the cotangent Laplacian of the faces as given, a jit-compiled pure function of the
+        positions (works inside ``jit``/``grad``/``vmap``). ``"intrinsic_delaunay"``: the cotangent Laplacian of
+        the intrinsic Delaunay triangulation (equals libigl's ``intrinsic_delaunay_cotmatrix``; oriented
+        edge-manifold meshes). ``"robust"``: Sharp & Crane 2020's tufted intrinsic-Delaunay Laplacian (equals
+        ``robust_laplacian.mesh_laplacian``; any triangle mesh, non-manifold included).
+    mollify_factor : float
+        ``kind="robust"`` only: intrinsic mollification ``delta = mollify_factor * mean edge length``
+        (robust_laplacian's default 1e-5; 0 disables it).
+    triangulation : IntrinsicTriangulation, optional
+        Intrinsic kinds only: the edge flips from :func:`jaxspectral.intrinsic_triangulation`. By default they
+        are computed (and cached) from the concrete positions, which is impossible inside ``jit``/``grad``/``vmap``:
+        there, pass a triangulation computed outside.
 
     Returns
     -------
     stiffness, mass : SymmetricSparse, shape (n, n)
-        ``stiffness`` is positive semi-definite, ``stiffness == -igl.cotmatrix``; ``stiffness @ 1 == 0``.
+        ``stiffness`` is positive semi-definite; ``stiffness @ 1 == 0``. For ``"cotan"``
+        ``stiffness == -igl.cotmatrix`` on :func:`edge_pattern`; for the intrinsic kinds the pattern is that of the
+        intrinsic edges (``triangulation.pattern``).
+
+    Raises
+    ------
+    ValueError
+        For an unknown ``mass`` or ``kind``, a negative ``mollify_factor``, or a triangulation of another kind.
+    TypeError
+        For an intrinsic kind inside ``jit``/``grad``/``vmap`` without ``triangulation``.
+    MeshError
+        For ``"intrinsic_delaunay"`` on a non-manifold or inconsistently oriented mesh.
 
     Notes
     -----
@@ -213,6 +259,22 @@ def laplacian(mesh: Mesh, mass: MassType = "lumped") -> tuple[SymmetricSparse, S
     (three or more faces) and duplicated faces (counted once per copy) ``stiffness == -igl.cotmatrix`` and the
     mass equals ``igl.massmatrix`` as well.
 
+    **Intrinsic kinds and gradients.** The flips are combinatorial: they are computed on the host from the
+    concrete positions (no gradient) and replayed in JAX, each new diagonal a smooth function of the lengths of
+    its two triangles, so gradients with respect to the positions flow through the (mollified) flipped lengths into
+    both matrices. When the positions change (an optimisation step) the replayed flips stay those of the old
+    positions, and the matrices stay a smooth function of the positions: while every replayed flip is across a
+    convex quad (``triangulation.invalid_flips(vertices) == 0``, small steps) they are the Laplacian and mass of an
+    intrinsic triangulation of the new surface (zero row sums, total mass = its area), but no longer of the
+    Delaunay one (``triangulation.delaunay_violations(vertices) > 0``: negative weights may reappear, and the
+    result differs from ``robust_laplacian`` at the new positions); after larger steps the replayed lengths
+    describe a slightly different metric. The Delaunay stiffness itself is continuous where the combinatorics
+    change, its mass is not. So recompute the triangulation outside the jitted step
+    (:func:`jaxspectral.intrinsic_triangulation` on the new positions, or this function called outside ``jit``,
+    which does it) after each step or whenever ``delaunay_violations`` is positive. Replays share one compilation
+    per shape of the flip record (mesh, number of intrinsic entries and of replay chunks); other shapes compile
+    once more.
+
     Examples
     --------
     >>> import jaxspectral as js
@@ -220,12 +282,21 @@ def laplacian(mesh: Mesh, mass: MassType = "lumped") -> tuple[SymmetricSparse, S
     >>> C, M = js.laplacian(mesh, mass="voronoi")
     >>> C.shape, bool(abs(M.diag.sum() - mesh.total_area) < 1e-4)
     ((42, 42), True)
+    >>> Cr, Mr = js.laplacian(mesh, kind="robust")
+    >>> bool(abs(Mr.diag.sum() - mesh.total_area) < 1e-3)
+    True
     """
     if mass not in _MASS_TYPES:
         raise ValueError(f"unknown mass type {mass!r}; expected one of {_MASS_TYPES}")
-    topo = mesh.topology
-    l2 = squared_edge_lengths(mesh.vertices, _faces(topo))
-    return stiffness_from_squared_lengths(l2, topo), mass_from_squared_lengths(l2, topo, mass)
+    if kind == "cotan":
+        if triangulation is not None:
+            raise ValueError("triangulation is for kind='intrinsic_delaunay' or 'robust', not 'cotan'")
+        return _cotan_laplacian(mesh, mass)
+    if kind not in _LAPLACIAN_KINDS:
+        raise ValueError(f"unknown Laplacian kind {kind!r}; expected one of {_LAPLACIAN_KINDS}")
+    from ._robust import intrinsic_laplacian  # _robust builds on this module's helpers
+
+    return intrinsic_laplacian(mesh, mass, kind, mollify_factor, triangulation)
 
 
 @partial(jax.jit, static_argnames=("topology", "weights"))

@@ -37,7 +37,7 @@ import numpy as np
 import scipy.sparse
 from jaxtyping import Array, Float, Int
 
-from ._factor import factorize_spd
+from ._factor import factorize_spd, solve_by_handle
 from ._sparse import SymmetricSparse
 
 __all__ = [
@@ -345,23 +345,18 @@ def _release(key: int) -> None:
         _FACTORS.pop(key, None)
 
 
+def _lookup(key: int):
+    with _FACTORS_LOCK:
+        factor = _FACTORS.get(key)
+    if factor is None:
+        raise RuntimeError(f"FactorizedPreconditioner: factor {key} was released (its preconditioner object was "
+                           "garbage collected); keep the object returned by FactorizedPreconditioner.build alive")
+    return factor
+
+
 def _solve_host(handle: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Host side of :class:`FactorizedPreconditioner`; ``handle`` (...) and ``r`` (..., n, b) broadcast."""
-    handle = np.asarray(handle)
-    r = np.asarray(r)
-    batch = np.broadcast_shapes(handle.shape, r.shape[:-2])
-    handle = np.broadcast_to(handle, batch)
-    r = np.broadcast_to(r, batch + r.shape[-2:])
-    out = np.empty(r.shape, r.dtype)
-    for idx in np.ndindex(*batch):
-        key = int(handle[idx])
-        with _FACTORS_LOCK:
-            factor = _FACTORS.get(key)
-        if factor is None:
-            raise RuntimeError(f"FactorizedPreconditioner: factor {key} was released (its preconditioner object was "
-                               "garbage collected); keep the object returned by FactorizedPreconditioner.build alive")
-        out[idx] = factor.solve(r[idx]).astype(r.dtype, copy=False)
-    return out
+    return solve_by_handle(handle, r, _lookup)
 
 
 class FactorizedPreconditioner(eqx.Module):
