@@ -23,7 +23,7 @@ from ._eigvjp import GradientWarning, attach_vjp, cut_cluster
 from ._factor import factorize_spd
 from ._lobpcg import as_pytree_callable, block_size, lobpcg
 from ._mesh import Mesh
-from ._operators import LaplacianKind, MassType, laplacian
+from ._operators import LaplacianKind, MassType, laplacian, lift_interior
 from ._robust import IntrinsicTriangulation
 from ._sparse import SparsityPattern, SymmetricSparse
 
@@ -585,6 +585,10 @@ def spectrum(
     :func:`laplacian` (``kind="robust"`` for non-manifold meshes; inside ``grad``/``jit`` the intrinsic kinds need
     a ``triangulation`` from :func:`intrinsic_triangulation`), other keyword arguments to :func:`eigsh`.
 
+    Unreferenced vertices (used by no face: zero mass, no eigenproblem there) are left out of the solve and get
+    zero rows in ``evecs`` (``evecs.T @ M @ evecs = I`` still holds); ``Mesh`` warned about them when it was built.
+    With ``return_info=True`` the info's ``block`` has the referenced vertices' rows only.
+
     Examples
     --------
     >>> import jaxspectral as js
@@ -593,7 +597,12 @@ def spectrum(
     (642, 9)
     """
     C, M = laplacian(mesh, mass=mass, kind=kind, mollify_factor=mollify_factor, triangulation=triangulation)
-    return eigsh(C, M, k, method, **kwargs)
+    referenced = mesh.topology.referenced
+    if referenced.all():
+        return eigsh(C, M, k, method, **kwargs)
+    keep = np.flatnonzero(referenced)
+    out = eigsh(C.restrict(keep), M.restrict(keep), k, method, **kwargs)
+    return (out[0], lift_interior(out[1], keep, mesh.n_vertices), *out[2:])
 
 
 def complete_cluster_k(evals: Any, k: int, gap: float | None = None) -> int:

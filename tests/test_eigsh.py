@@ -459,3 +459,19 @@ def test_float32_on_a_real_scan(lion):
     w, U, info = js.eigsh(C, M, 30, method="lobpcg", return_info=True)
     assert w.dtype == U.dtype == jnp.float32 and bool(jnp.all(info.converged))
     np.testing.assert_allclose(np.asarray(w[1:], np.float64), ref[1:], rtol=1.2e-4)
+
+
+def test_spectrum_leaves_unreferenced_vertices_out():
+    """A vertex used by no face (zero mass) no longer stops spectrum: it is left out of the solve, gets zero
+    eigenvector rows, and gradients flow (zero at that vertex)."""
+    base = js.shapes.ellipsoid(1)
+    v = np.vstack([np.asarray(base.vertices), [[3.0, 3.0, 3.0]]])
+    with pytest.warns(js.MeshWarning, match="unreferenced"):
+        mesh = js.Mesh(v, base.faces)
+    w, U = js.spectrum(mesh, 6, method="dense")
+    w0, U0 = js.spectrum(base, 6, method="dense")
+    np.testing.assert_allclose(w, w0, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(U[:-1], U0, atol=1e-10)
+    assert float(jnp.abs(U[-1]).max()) == 0.0
+    g = jax.grad(lambda x: jnp.sum(js.spectrum(mesh.replace(vertices=x), 6, method="dense")[0]))(mesh.vertices)
+    assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g[-1]).max()) == 0.0
