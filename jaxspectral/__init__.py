@@ -125,6 +125,11 @@ from ._optimize import signed_volume as signed_volume
 from ._optimize import triangle_quality as triangle_quality
 from ._optimize import volume_change as volume_change
 from ._optimize import wks_loss as wks_loss
+from ._pointcloud import PointCloud as PointCloud
+from ._pointcloud import PointCloudTriangulation as PointCloudTriangulation
+from ._pointcloud import point_cloud_laplacian as point_cloud_laplacian
+from ._pointcloud import point_cloud_triangles as point_cloud_triangles
+from ._pointcloud import point_cloud_triangulation as point_cloud_triangulation
 from ._precond import AMGPreconditioner as AMGPreconditioner
 from ._precond import FactorizedPreconditioner as FactorizedPreconditioner
 from ._precond import JacobiPreconditioner as JacobiPreconditioner

@@ -286,11 +286,18 @@ def _edge_angles(v: np.ndarray, tail: np.ndarray, tip: np.ndarray, opp: np.ndarr
     return np.arctan2(np.sum(y * out, axis=1), np.sum(x * out, axis=1))
 
 
-def _tufted_cover(v: np.ndarray, topology: Topology) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _tufted_cover(v: np.ndarray, topology: Topology, stacked: bool = False
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The tufted cover's connectivity: faces (2m, 3), corner -> edge (6m,), edge -> its two corners (3m, 2),
     edge -> input edge (3m,). Face ``f + m`` is face ``f`` reversed; around every input edge the incident faces
     are ordered by decreasing angle (robust_laplacian's order) and glued cyclically, the sheet of each face that
-    runs against the edge's direction (as in its first face) to the next face's sheet that runs along it."""
+    runs against the edge's direction (as in its first face) to the next face's sheet that runs along it.
+
+    Ties (copies of one triangle have equal angles) go by face index (robust_laplacian's order), or, with
+    ``stacked``, by face index along the edge's reference direction and by decreasing index against it: for faces
+    given as sorted vertex triples in lexicographic order (copies consecutive and equally oriented) the copies then
+    form the same stack at all three of their edges, so the cover does not depend on the labels of the points
+    (the point-cloud Laplacian's permutation and rigid-motion invariance)."""
     f = topology.faces.astype(np.int64)
     m = f.shape[0]
     order, ptr = topology._half_edges  # corner ids 3 f + k grouped by edge, by face within an edge
@@ -306,7 +313,12 @@ def _tufted_cover(v: np.ndarray, topology: Topology) -> tuple[np.ndarray, np.nda
         ang = np.zeros(h.size)
         hn = h[nm]
         ang[nm] = _edge_angles(v, tail[edge_of[nm]], tip[edge_of[nm]], f[hn // 3, hn % 3])
-        perm = np.lexsort((np.arange(h.size), -ang, edge_of))
+        if stacked:
+            fi0, ki0 = h // 3, h % 3
+            tie = np.where(f[fi0, (ki0 + 1) % 3] == tail[edge_of], fi0, -fi0)
+        else:
+            tie = np.arange(h.size)
+        perm = np.lexsort((tie, -ang, edge_of))
         h = h[perm]
     pos = np.arange(h.size)
     start, end = ptr[edge_of], ptr[edge_of + 1]

@@ -339,9 +339,12 @@ def test_jit_cache_and_triangulation_reuse(lion):
     assert js.intrinsic_triangulation(lion) is tri  # cached per positions
     f = jax.jit(lambda v: js.laplacian(lion.replace(vertices=v), kind="robust", triangulation=tri)[0].diag)
     f(lion.vertices)
+    # one eager call first: the jitted replay's own cache counts eager calls only (inside f it is inlined), and
+    # whether an earlier test already made that entry depends on the test order
+    js.laplacian(lion.replace(vertices=lion.vertices * 1.02), kind="robust", triangulation=tri)
     before = _intrinsic_values._cache_size()
     f(lion.vertices * 1.01)
-    js.laplacian(lion.replace(vertices=lion.vertices * 1.02), kind="robust", triangulation=tri)
+    js.laplacian(lion.replace(vertices=lion.vertices * 1.03), kind="robust", triangulation=tri)
     assert _intrinsic_values._cache_size() == before
     # cotangent weights are scale invariant (the mollification scales with the mesh)
     np.testing.assert_allclose(np.asarray(f(lion.vertices * 2.0)), np.asarray(f(lion.vertices)), rtol=1e-10)
