@@ -440,6 +440,8 @@ def test_eager_checks_are_one_device_reduction(monkeypatch):
     real = np.asarray
     import jaxspectral._eigsh as es
 
+    es._check_args(C, M, 4, "dense")  # compile the reduction first (tracing calls np.asarray on its own)
+
     monkeypatch.setattr(es.np, "asarray", lambda a, *args, **kw: copies.append(getattr(a, "shape", None))
                         or real(a, *args, **kw))
     es._check_args(C, M, 4, "dense")
