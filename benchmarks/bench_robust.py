@@ -26,7 +26,6 @@ Results go to ``benchmarks/results/robust.json`` (``robust_quick.json`` with ``-
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
@@ -36,11 +35,11 @@ import jax
 jax.config.update("jax_enable_x64", True)
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
+import bench_operators  # noqa: E402
 import igl  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import robust_laplacian  # noqa: E402
-import trimesh  # noqa: E402
 from _timing import Suite, ms, write_results  # noqa: E402
 
 import jaxspectral as js  # noqa: E402
@@ -50,30 +49,10 @@ ROOT = Path(__file__).resolve().parents[1]
 FACTOR = 1e-5
 
 
-def shared_dir() -> Path | None:
-    """``$JAXSPECTRAL_SHARED`` or ``../shared`` beside the checkout, if it holds ``data``."""
-    env = os.environ.get("JAXSPECTRAL_SHARED")
-    p = Path(env) if env else ROOT.parent / "shared"
-    return p if (p / "data").is_dir() else None
-
-
 def meshes(quick: bool) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """(label, V float64, F int64): cat-00 and its second midpoint subdivision (cat-00 only in quick mode)."""
-    shared = shared_dir()
-    path = shared / "data" / "pyfm" / "cat-00.off" if shared else None
-    if path is None or not path.exists():
-        if not quick:
-            raise SystemExit("needs ../shared/data/pyfm/cat-00.off (or $JAXSPECTRAL_SHARED); try --quick")
-        ico = js.shapes.icosphere(3)
-        return [("icosphere(3)", np.asarray(ico.vertices, np.float64), np.asarray(ico.faces, np.int64))]
-    t = trimesh.load(path, process=False, force="mesh")
-    v, f = np.asarray(t.vertices, np.float64), np.asarray(t.faces, np.int64)
-    out = [("cat-00", v, f)]
-    if not quick:
-        for _ in range(2):
-            v, f = trimesh.remesh.subdivide(v, f)
-        out.append(("cat-00 sub2", np.ascontiguousarray(v, np.float64), np.ascontiguousarray(f, np.int64)))
-    return out
+    """(label, V float64, F int64): cat-00 and its second midpoint subdivision (cat-00 only in quick mode), from
+    ``bench_operators.meshes`` (the same meshes, the same data lookup)."""
+    return [m for m in bench_operators.meshes(quick) if m[0] != "cat-00 sub1"]
 
 
 def check(C: js.SymmetricSparse, M: js.SymmetricSparse, L, Mr) -> dict:
