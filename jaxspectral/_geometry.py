@@ -9,6 +9,7 @@ cotangents.
 from __future__ import annotations
 
 from types import ModuleType
+from typing import Literal
 
 import jax.numpy as jnp
 import numpy as np
@@ -131,3 +132,19 @@ def vertex_normals(vertices: Float[Array, "n 3"], faces: Int[Array, "m 3"]) -> F
     x = _face_cross(vertices, faces)  # length 2A, direction normal
     acc = jnp.zeros_like(vertices).at[faces.reshape(-1)].add(jnp.repeat(x, 3, axis=0))
     return _safe_normalize(acc)
+
+
+#: mass matrix kinds (:func:`jaxspectral.mass_matrix`)
+MassType = Literal["lumped", "voronoi", "fem"]
+_MASS_TYPES = ("lumped", "voronoi", "fem")
+
+
+def _voronoi_corner_areas(l2: Float[Array, "m 3"], areas: Float[Array, " m"]) -> Float[Array, "m 3"]:
+    """Mixed Voronoi area of each corner (Meyer et al. 2002, as libigl's MASSMATRIX_TYPE_VORONOI)."""
+    cot = cotangents_from_squared_lengths(l2, areas)
+    # corner i: edges (i, i+1) and (i, i+2) are opposite corners i+2 and i+1
+    vor = (l2[:, _PREV] * cot[:, _PREV] + l2[:, _NEXT] * cot[:, _NEXT]) / 8.0
+    obtuse = cot < 0
+    any_obtuse = jnp.any(obtuse, axis=1, keepdims=True)
+    a = areas[:, None]
+    return jnp.where(any_obtuse, jnp.where(obtuse, 0.5 * a, 0.25 * a), vor)

@@ -16,7 +16,7 @@ boundary) and :func:`jaxspectral.dirichlet_spectrum` (eigen layer, ``_spectra.py
 touching the boundary), and gradients reach them.
 
 Intrinsic kinds: ``laplacian(mesh, kind="intrinsic_delaunay" | "robust")`` delegates to ``_robust.py`` (operator
-layer too; it builds on this module's helpers, so this module imports it inside :func:`laplacian`).
+layer too; it imports nothing from this module).
 
 This module is the operator layer: it imports nothing from the eigensolvers (``_eigsh``, ``_spectra``), which
 import it.
@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from functools import partial
 from types import ModuleType
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import jax
 import jax.numpy as jnp
@@ -34,21 +34,22 @@ import numpy as np
 from jaxtyping import Array, Float, Int
 
 from ._geometry import (
+    _MASS_TYPES,
     _NEXT,
     _PREV,
+    MassType,
     _face_cross,
     _safe_normalize,
     _safe_sqrt,
+    _voronoi_corner_areas,
     cotangents_from_squared_lengths,
     face_areas_from_squared_lengths,
     squared_edge_lengths,
 )
 from ._mesh import Mesh
+from ._robust import IntrinsicTriangulation, intrinsic_laplacian
 from ._sparse import SparsityPattern, SymmetricSparse
 from ._topology import Topology
-
-if TYPE_CHECKING:
-    from ._robust import IntrinsicTriangulation
 
 __all__ = [
     "MassType",
@@ -69,8 +70,6 @@ __all__ = [
     "lift_interior",
 ]
 
-MassType = Literal["lumped", "voronoi", "fem"]
-_MASS_TYPES = ("lumped", "voronoi", "fem")
 LaplacianKind = Literal["cotan", "intrinsic_delaunay", "robust"]
 _LAPLACIAN_KINDS = ("cotan", "intrinsic_delaunay", "robust")
 
@@ -122,17 +121,6 @@ def stiffness_from_squared_lengths(l2: Float[Array, "m 3"], topology: Topology) 
     # vertex i of a face touches the edges opposite its two other corners
     diag = _scatter_vertices(half_cot[:, _NEXT] + half_cot[:, _PREV], topology)
     return SymmetricSparse(edge_pattern(topology), diag, -w)
-
-
-def _voronoi_corner_areas(l2: Float[Array, "m 3"], areas: Float[Array, " m"]) -> Float[Array, "m 3"]:
-    """Mixed Voronoi area of each corner (Meyer et al. 2002, as libigl's MASSMATRIX_TYPE_VORONOI)."""
-    cot = cotangents_from_squared_lengths(l2, areas)
-    # corner i: edges (i, i+1) and (i, i+2) are opposite corners i+2 and i+1
-    vor = (l2[:, _PREV] * cot[:, _PREV] + l2[:, _NEXT] * cot[:, _NEXT]) / 8.0
-    obtuse = cot < 0
-    any_obtuse = jnp.any(obtuse, axis=1, keepdims=True)
-    a = areas[:, None]
-    return jnp.where(any_obtuse, jnp.where(obtuse, 0.5 * a, 0.25 * a), vor)
 
 
 def mass_from_squared_lengths(
@@ -294,7 +282,6 @@ def laplacian(
         return _cotan_laplacian(mesh, mass)
     if kind not in _LAPLACIAN_KINDS:
         raise ValueError(f"unknown Laplacian kind {kind!r}; expected one of {_LAPLACIAN_KINDS}")
-    from ._robust import intrinsic_laplacian  # _robust builds on this module's helpers
 
     return intrinsic_laplacian(mesh, mass, kind, mollify_factor, triangulation)
 

@@ -27,7 +27,7 @@ Two stages:
    lengths into the stiffness and mass.
 
 This module is the operator layer: it imports geometry, sparse and operator helpers, nothing from the eigensolvers.
-``_operators.laplacian`` reaches it with a function-level import (``_robust`` imports ``_operators`` helpers).
+``_operators.laplacian`` dispatches to it; it imports nothing from ``_operators`` (its helpers live in ``_geometry``).
 """
 
 from __future__ import annotations
@@ -44,14 +44,16 @@ from jaxtyping import Array, Float
 
 from ._errors import MeshError
 from ._geometry import (
+    _MASS_TYPES,
     _NEXT,
     _PREV,
+    MassType,
     _safe_sqrt,
+    _voronoi_corner_areas,
     cotangents_from_squared_lengths,
     face_areas_from_squared_lengths,
 )
 from ._mesh import Mesh
-from ._operators import _MASS_TYPES, MassType, _voronoi_corner_areas
 from ._sparse import SparsityPattern, SymmetricSparse
 from ._topology import Topology
 
