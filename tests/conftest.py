@@ -38,7 +38,7 @@ def import_oracle(name: str):
         pytest.skip(msg)
 
 
-@pytest.fixture
+@pytest.fixture(scope="package")
 def oracle():
     """``oracle("igl")`` imports an oracle library: skip outside CI when missing, fail in CI (:func:`import_oracle`)."""
     return import_oracle

@@ -14,6 +14,8 @@ import scipy.sparse.linalg
 
 import jaxspectral as js
 
+from ._meshes import book
+
 try:
     import igl
 except ImportError:  # the oracle of this file, in the test extra: a failure in CI (conftest.import_oracle)
@@ -23,27 +25,6 @@ except ImportError:  # the oracle of this file, in the test extra: a failure in 
 
 
 # -- meshes built here -----------------------------------------------------------------------------------------------
-
-
-def book(pages: int = 3, res: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """``pages`` triangulated unit squares glued along one spine (the z axis): every spine edge has ``pages``
-    faces. Spine vertices are ``0 .. res``."""
-    sq = js.shapes.square(res)
-    uv = np.asarray(sq.vertices)[:, :2]  # x: along the spine, y: away from it
-    spine = np.flatnonzero(uv[:, 1] == 0)
-    rest = np.flatnonzero(uv[:, 1] > 0)
-    verts = [np.stack([np.zeros(spine.size), np.zeros(spine.size), uv[spine, 0]], axis=1)]
-    faces = []
-    for p in range(pages):
-        theta = 2 * np.pi * p / pages + 0.3
-        idx = np.empty(uv.shape[0], dtype=np.int64)
-        idx[spine] = np.arange(spine.size)
-        offset = sum(len(x) for x in verts)
-        idx[rest] = offset + np.arange(rest.size)
-        t = uv[rest, 1]
-        verts.append(np.stack([t * np.cos(theta), t * np.sin(theta), uv[rest, 0]], axis=1))
-        faces.append(idx[sq.faces])
-    return np.concatenate(verts), np.concatenate(faces)
 
 
 def two_squares_touching() -> tuple[np.ndarray, np.ndarray]:

@@ -14,6 +14,8 @@ import scipy.sparse
 import jaxspectral as js
 from jaxspectral._robust import _CACHE, _intrinsic_values, intrinsic_triangulation
 
+from ._meshes import book
+
 # -- meshes built here -----------------------------------------------------------------------------------------------
 
 
@@ -21,28 +23,6 @@ def quiet_mesh(v, f) -> js.Mesh:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", js.MeshWarning)
         return js.Mesh(np.asarray(v, np.float64), np.asarray(f))
-
-
-def book(pages: int = 3, res: int = 4, noise: float = 0.0, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """``pages`` triangulated unit squares glued along one spine (the z axis), as in test_repair.py; ``noise``
-    jitters the vertices (so the pages are not flat and flips happen)."""
-    sq = js.shapes.square(res)
-    uv = np.asarray(sq.vertices)[:, :2]
-    spine = np.flatnonzero(uv[:, 1] == 0)
-    rest = np.flatnonzero(uv[:, 1] > 0)
-    verts = [np.stack([np.zeros(spine.size), np.zeros(spine.size), uv[spine, 0]], axis=1)]
-    faces = []
-    for p in range(pages):
-        theta = 2 * np.pi * p / pages + 0.3
-        idx = np.empty(uv.shape[0], dtype=np.int64)
-        idx[spine] = np.arange(spine.size)
-        offset = sum(len(x) for x in verts)
-        idx[rest] = offset + np.arange(rest.size)
-        t = uv[rest, 1]
-        verts.append(np.stack([t * np.cos(theta), t * np.sin(theta), uv[rest, 0]], axis=1))
-        faces.append(idx[np.asarray(sq.faces)])
-    v = np.concatenate(verts)
-    return v + noise * np.random.default_rng(seed).standard_normal(v.shape), np.concatenate(faces)
 
 
 def obtuse_fan() -> tuple[np.ndarray, np.ndarray]:
