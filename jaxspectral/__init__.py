@@ -39,7 +39,6 @@ from ._eigsh import default_preconditioner as default_preconditioner
 from ._eigsh import default_shift as default_shift
 from ._eigsh import eigsh as eigsh
 from ._eigsh import relative_residuals as relative_residuals
-from ._eigsh import spectrum as spectrum
 from ._eigvjp import GradientWarning as GradientWarning
 from ._eigvjp import attach_vjp as attach_vjp
 from ._errors import MeshError as MeshError
@@ -144,6 +143,7 @@ from ._robust import intrinsic_triangulation as intrinsic_triangulation
 from ._sparse import SparsityPattern as SparsityPattern
 from ._sparse import SymmetricSparse as SymmetricSparse
 from ._spectra import dirichlet_spectrum as dirichlet_spectrum
+from ._spectra import spectrum as spectrum
 from ._topology import Topology as Topology
 
 __version__ = "0.1.0"

@@ -22,9 +22,6 @@ from jaxtyping import Array, Bool, Float, Int
 from ._eigvjp import GradientWarning, attach_vjp, cut_cluster
 from ._factor import factorize_spd
 from ._lobpcg import as_pytree_callable, block_size, lobpcg
-from ._mesh import Mesh
-from ._operators import LaplacianKind, MassType, laplacian, lift_interior
-from ._robust import IntrinsicTriangulation
 from ._sparse import SparsityPattern, SymmetricSparse
 
 __all__ = [
@@ -33,7 +30,6 @@ __all__ = [
     "complete_cluster_k",
     "default_preconditioner",
     "eigsh",
-    "spectrum",
     "relative_residuals",
     "default_shift",
     "DENSE_MAX_N",
@@ -566,43 +562,6 @@ def default_preconditioner(C: SymmetricSparse, M: SymmetricSparse, shift=None):
     from ._precond import AMGPreconditioner
 
     return AMGPreconditioner.build(C, M)
-
-
-def spectrum(
-    mesh: Mesh,
-    k: int,
-    mass: MassType = "lumped",
-    method: Method = "auto",
-    *,
-    kind: LaplacianKind = "cotan",
-    mollify_factor: float = 1e-5,
-    triangulation: IntrinsicTriangulation | None = None,
-    **kwargs: Any,
-) -> tuple[Float[Array, " k"], Float[Array, "n k"]]:
-    """The ``k`` smallest Laplace-Beltrami eigenpairs of a mesh: :func:`laplacian` then :func:`eigsh`.
-
-    Differentiable with respect to ``mesh.vertices``; ``kind``, ``mollify_factor`` and ``triangulation`` go to
-    :func:`laplacian` (``kind="robust"`` for non-manifold meshes; inside ``grad``/``jit`` the intrinsic kinds need
-    a ``triangulation`` from :func:`intrinsic_triangulation`), other keyword arguments to :func:`eigsh`.
-
-    Unreferenced vertices (used by no face: zero mass, no eigenproblem there) are left out of the solve and get
-    zero rows in ``evecs`` (``evecs.T @ M @ evecs = I`` still holds); ``Mesh`` warned about them when it was built.
-    With ``return_info=True`` the info's ``block`` has the referenced vertices' rows only.
-
-    Examples
-    --------
-    >>> import jaxspectral as js
-    >>> evals, evecs = js.spectrum(js.shapes.icosphere(3), 9)
-    >>> evecs.shape
-    (642, 9)
-    """
-    C, M = laplacian(mesh, mass=mass, kind=kind, mollify_factor=mollify_factor, triangulation=triangulation)
-    referenced = mesh.topology.referenced
-    if referenced.all():
-        return eigsh(C, M, k, method, **kwargs)
-    keep = np.flatnonzero(referenced)
-    out = eigsh(C.restrict(keep), M.restrict(keep), k, method, **kwargs)
-    return (out[0], lift_interior(out[1], keep, mesh.n_vertices), *out[2:])
 
 
 def complete_cluster_k(evals: Any, k: int, gap: float | None = None) -> int:

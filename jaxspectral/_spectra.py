@@ -6,18 +6,18 @@ nothing from here or from ``_eigsh``, so new operator families never create an i
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
+import numpy as np
 from jaxtyping import Array, Float
 
-from ._eigsh import eigsh
+from ._eigsh import Method, eigsh
 from ._mesh import Mesh
-from ._operators import MassType, dirichlet_laplacian, lift_interior
+from ._operators import LaplacianKind, MassType, dirichlet_laplacian, laplacian, lift_interior
+from ._robust import IntrinsicTriangulation
 
-__all__ = ["dirichlet_spectrum"]
+__all__ = ["dirichlet_spectrum", "spectrum"]
 
-# the methods of jaxspectral.eigsh (its own ``Method`` annotation, restated here for the signature)
-Method = Literal["auto", "dense", "shift_invert", "lobpcg"]
 
 
 def dirichlet_spectrum(
@@ -60,3 +60,40 @@ def dirichlet_spectrum(
     if not lift:
         return out
     return (out[0], lift_interior(out[1], interior, mesh.n_vertices), *out[2:])
+
+
+def spectrum(
+    mesh: Mesh,
+    k: int,
+    mass: MassType = "lumped",
+    method: Method = "auto",
+    *,
+    kind: LaplacianKind = "cotan",
+    mollify_factor: float = 1e-5,
+    triangulation: IntrinsicTriangulation | None = None,
+    **kwargs: Any,
+) -> tuple[Float[Array, " k"], Float[Array, "n k"]]:
+    """The ``k`` smallest Laplace-Beltrami eigenpairs of a mesh: :func:`laplacian` then :func:`eigsh`.
+
+    Differentiable with respect to ``mesh.vertices``; ``kind``, ``mollify_factor`` and ``triangulation`` go to
+    :func:`laplacian` (``kind="robust"`` for non-manifold meshes; inside ``grad``/``jit`` the intrinsic kinds need
+    a ``triangulation`` from :func:`intrinsic_triangulation`), other keyword arguments to :func:`eigsh`.
+
+    Unreferenced vertices (used by no face: zero mass, no eigenproblem there) are left out of the solve and get
+    zero rows in ``evecs`` (``evecs.T @ M @ evecs = I`` still holds); ``Mesh`` warned about them when it was built.
+    With ``return_info=True`` the info's ``block`` has the referenced vertices' rows only.
+
+    Examples
+    --------
+    >>> import jaxspectral as js
+    >>> evals, evecs = js.spectrum(js.shapes.icosphere(3), 9)
+    >>> evecs.shape
+    (642, 9)
+    """
+    C, M = laplacian(mesh, mass=mass, kind=kind, mollify_factor=mollify_factor, triangulation=triangulation)
+    referenced = mesh.topology.referenced
+    if referenced.all():
+        return eigsh(C, M, k, method, **kwargs)
+    keep = np.flatnonzero(referenced)
+    out = eigsh(C.restrict(keep), M.restrict(keep), k, method, **kwargs)
+    return (out[0], lift_interior(out[1], keep, mesh.n_vertices), *out[2:])
