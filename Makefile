@@ -30,13 +30,13 @@ test: $(VENV)/.installed-test
 	$(BIN)/python -m ruff check jaxspectral tests benchmarks
 	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
 
-# torch-based oracles (largesteps): the oracle extra (torch 2.13.0, several hundred MB) and the tests marked oracle
+# torch-based oracles (largesteps, geomfum): the oracle extra (torch 2.13.0, several hundred MB) and the tests marked oracle
 $(VENV)/.installed-oracle: $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet -e ".[test,oracle]"
 	touch $(VENV)/.installed $(VENV)/.installed-test $@
 
 oracle: $(VENV)/.installed-oracle
-	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -p no:xdist -m oracle tests/test_largesteps.py
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest -p no:xdist -m oracle tests
 
 lint: $(VENV)/.installed-test
 	$(BIN)/python -m ruff check jaxspectral tests benchmarks
