@@ -39,6 +39,15 @@ DESCRIBED_ON_PAGE: set[str] = set()  # public names documented in page text inst
 def on_config(config):
     # notebooks execute on small settings (as tests/test_notebooks.py runs them); JAXSPECTRAL_NB_QUICK=0 for the
     # full ones. One BLAS thread: the build runs beside the test suite on small machines.
+    # JAXSPECTRAL_DOCS_EXECUTE=a,b executes only notebooks a.ipynb and b.ipynb (the others render without outputs):
+    # tests/test_docs.py checks the rendering of one executed notebook, tests/test_notebooks.py executes them all, so
+    # the test build does not execute every notebook a second time. `make docs` executes all of them.
+    only = os.environ.get("JAXSPECTRAL_DOCS_EXECUTE", "").strip()
+    if only:
+        keep = {name.strip() for name in only.split(",") if name.strip()}
+        notebooks = sorted((Path(config["docs_dir"]).parent / "notebooks").glob("*.ipynb"))
+        others = [f"*/notebooks/{p.name}" for p in notebooks if p.stem not in keep]
+        config["plugins"]["mkdocs-jupyter"].config["execute_ignore"] = others
     os.environ.setdefault("JAXSPECTRAL_NB_QUICK", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     os.environ.setdefault("MPLBACKEND", "module://matplotlib_inline.backend_inline")

@@ -255,7 +255,9 @@ def _check_notebook(page, screenshots: Path | None) -> list[str]:
 
 def _build(site: Path) -> float:
     env = {**os.environ, "JAXSPECTRAL_NB_QUICK": os.environ.get("JAXSPECTRAL_NB_QUICK", "1"),
-           "OPENBLAS_NUM_THREADS": "1", "NO_MKDOCS_2_WARNING": "1"}
+           "OPENBLAS_NUM_THREADS": "1", "NO_MKDOCS_2_WARNING": "1",
+           # execute only the notebook whose rendering is checked: tests/test_notebooks.py executes all of them
+           "JAXSPECTRAL_DOCS_EXECUTE": NOTEBOOK.split("/")[1]}
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=900)
