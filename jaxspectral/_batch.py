@@ -12,6 +12,14 @@ vertex positions ``(B, n, 3)`` differ. Solvers under ``vmap``:
   factorisations need concrete positions, so it cannot run under ``jax.grad`` of the positions.
 
 With ``"dense"`` and ``"shift_invert"`` everything stays differentiable with respect to the batch of positions.
+
+Other Laplacians, where the connectivity is shared: ``kind="intrinsic_delaunay"`` / ``"robust"`` replay one
+intrinsic triangulation (``triangulation``, by default the flips of ``mesh``'s own positions) for every member, and a
+:class:`~jaxspectral.PointCloud` in place of ``mesh`` gives every member its neighbourhoods (soup) and flips. The
+members' matrices are then those of that fixed combinatorics at their positions: exact for members whose Delaunay
+flips and neighbourhoods are the same (small deformations), an intrinsic but not Delaunay triangulation otherwise
+(``triangulation.delaunay_violations(v)`` counts the difference); for each member's own Delaunay Laplacian, loop
+over :func:`jaxspectral.spectrum`.
 """
 
 from __future__ import annotations
@@ -29,21 +37,65 @@ from ._descriptors import hks
 from ._eigsh import eigsh
 from ._mesh import Mesh
 from ._operators import laplacian
+from ._pointcloud import PointCloud, PointCloudTriangulation, point_cloud_laplacian
+from ._robust import IntrinsicTriangulation, intrinsic_triangulation
 
 __all__ = ["batch_laplacian", "batch_spectrum", "batch_hks", "sharded_spectrum"]
 
 
-def _check(mesh: Mesh, vertices: Any) -> Any:
+def _check(mesh: Mesh | PointCloud, vertices: Any) -> Any:
+    n = mesh.n_points if isinstance(mesh, PointCloud) else mesh.n_vertices
     shape = getattr(vertices, "shape", None)
-    if shape is None or len(shape) != 3 or tuple(shape[1:]) != (mesh.n_vertices, 3):
-        raise ValueError(f"vertices batch must have shape (B, {mesh.n_vertices}, 3); got {shape}")
-    return jnp.asarray(vertices, mesh.vertices.dtype)
+    if shape is None or len(shape) != 3 or tuple(shape[1:]) != (n, 3):
+        raise ValueError(f"vertices batch must have shape (B, {n}, 3); got {shape}")
+    return jnp.asarray(vertices, (mesh.points if isinstance(mesh, PointCloud) else mesh.vertices).dtype)
 
 
-def batch_laplacian(mesh: Mesh, vertices: Any, mass: str = "lumped"):
-    """Stiffness and mass of every mesh of the batch: :class:`SymmetricSparse` with batched values ``(B, ...)``."""
+def _fixed_triangulation(mesh: Mesh | PointCloud, mass: str, kind: str, mollify_factor: float, triangulation: Any):
+    """The shared combinatorics of a batch: ``None`` (cotangent), an IntrinsicTriangulation or a
+    PointCloudTriangulation, computed from ``mesh``'s own positions unless given; checks the arguments."""
+    if isinstance(mesh, PointCloud):
+        if kind not in ("cotan", "robust"):
+            raise ValueError(f"kind={kind!r} needs faces; a PointCloud batch has the point-cloud Laplacian only")
+        if mass != "lumped":
+            raise ValueError(f"mass={mass!r}: the point-cloud Laplacian has a lumped mass only")
+        if triangulation is None:
+            return mesh.triangulation(mollify_factor)
+        if not isinstance(triangulation, PointCloudTriangulation):
+            raise TypeError(f"a PointCloud batch takes a PointCloudTriangulation; got {type(triangulation).__name__}")
+        return triangulation
+    if not isinstance(mesh, Mesh):
+        raise TypeError(f"mesh must be a Mesh or a PointCloud; got {type(mesh).__name__}")
+    if kind == "cotan":
+        if triangulation is not None:
+            raise ValueError("triangulation is for kind='intrinsic_delaunay' or 'robust'")
+        return None
+    if triangulation is None:
+        return intrinsic_triangulation(mesh, kind, mollify_factor)
+    if not isinstance(triangulation, IntrinsicTriangulation):
+        raise TypeError(f"a Mesh batch takes an IntrinsicTriangulation; got {type(triangulation).__name__}")
+    return triangulation
+
+
+def _operators(mesh: Mesh | PointCloud, v: Any, mass: str, kind: str, tri: Any):
+    """Stiffness and mass of one member (traceable: the combinatorics ``tri`` are fixed)."""
+    if isinstance(mesh, PointCloud):
+        return point_cloud_laplacian(v, triangulation=tri)
+    if tri is None:
+        return laplacian(mesh.replace(vertices=v), mass=mass)
+    return laplacian(mesh.replace(vertices=v), mass=mass, kind=kind, triangulation=tri)
+
+
+def batch_laplacian(mesh: Mesh | PointCloud, vertices: Any, mass: str = "lumped", *, kind: str = "cotan",
+                    mollify_factor: float = 1e-5, triangulation: Any = None):
+    """Stiffness and mass of every mesh of the batch: :class:`SymmetricSparse` with batched values ``(B, ...)``.
+
+    ``kind``, ``mollify_factor``, ``triangulation``: as :func:`jaxspectral.laplacian`, one triangulation shared by
+    the batch (by default that of ``mesh``'s positions); a :class:`~jaxspectral.PointCloud` ``mesh`` shares its
+    neighbourhoods and flips (see the module notes)."""
     vertices = _check(mesh, vertices)
-    return jax.vmap(lambda v: laplacian(mesh.replace(vertices=v), mass=mass))(vertices)
+    tri = _fixed_triangulation(mesh, mass, kind, mollify_factor, triangulation)
+    return jax.vmap(lambda v: _operators(mesh, v, mass, kind, tri))(vertices)
 
 
 def _lobpcg_preconditioners(C, M):
@@ -57,12 +109,12 @@ def _lobpcg_preconditioners(C, M):
     return stacked, precs  # keep ``precs`` alive: the factors are freed with them
 
 
-@partial(jax.jit, static_argnames=("k", "mass", "method", "kwargs_items"))
-def _batch_solve(mesh, vertices, k, mass, method, kwargs_items, precond=None):
+@partial(jax.jit, static_argnames=("k", "mass", "method", "kwargs_items", "kind", "tri"))
+def _batch_solve(mesh, vertices, k, mass, method, kwargs_items, kind="cotan", tri=None, precond=None):
     kwargs = dict(kwargs_items)
 
     def one(v, p):
-        C, M = laplacian(mesh.replace(vertices=v), mass=mass)
+        C, M = _operators(mesh, v, mass, kind, tri)
         extra = {"preconditioner": p} if p is not None else {}
         return eigsh(C, M, k, method, **extra, **kwargs)
 
@@ -71,19 +123,22 @@ def _batch_solve(mesh, vertices, k, mass, method, kwargs_items, precond=None):
     return jax.vmap(one)(vertices, precond)
 
 
-def batch_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", method: str = "dense",
-                   **kwargs: Any):
+def batch_spectrum(mesh: Mesh | PointCloud, vertices: Any, k: int, mass: str = "lumped", method: str = "dense", *,
+                   kind: str = "cotan", mollify_factor: float = 1e-5, triangulation: Any = None, **kwargs: Any):
     """The ``k`` smallest eigenpairs of every mesh ``mesh.replace(vertices=vertices[b])``, vectorised.
 
     Parameters
     ----------
-    mesh : Mesh
-        Gives the connectivity (its own positions are not used).
+    mesh : Mesh or PointCloud
+        Gives the connectivity (its own positions are not used, except to compute the shared triangulation of
+        an intrinsic ``kind`` or a point cloud when ``triangulation`` is not given).
     vertices : (B, n, 3)
     k : int
     mass : {"lumped", "voronoi", "fem"}
     method : {"dense", "shift_invert", "lobpcg"}
         See the module docstring. ``"auto"`` is not allowed (the choice must not depend on the batch).
+    kind, mollify_factor, triangulation
+        As :func:`batch_laplacian`: one intrinsic triangulation (or point-cloud triangulation) for the batch.
     **kwargs
         :func:`jaxspectral.eigsh` options (hashable values: ``tol``, ``vjp``, ``throw``, ``return_info``,
         ``guard``, ``maxiter``...).
@@ -96,27 +151,30 @@ def batch_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", meth
     if method not in ("dense", "shift_invert", "lobpcg"):
         raise ValueError(f"method must be 'dense', 'shift_invert' or 'lobpcg' for a batch; got {method!r}")
     vertices = _check(mesh, vertices)
+    tri = _fixed_triangulation(mesh, mass, kind, mollify_factor, triangulation)
     items = tuple(sorted(kwargs.items()))
     if method == "lobpcg" and "preconditioner" not in kwargs:
-        C, M = batch_laplacian(mesh, vertices, mass)
+        C, M = batch_laplacian(mesh, vertices, mass, kind=kind, triangulation=tri)
         precond, keep = _lobpcg_preconditioners(C, M)
-        out = _batch_solve(mesh, vertices, k, mass, method, items, precond)
+        out = _batch_solve(mesh, vertices, k, mass, method, items, kind, tri, precond)
         jax.block_until_ready(out)
         del keep
         return out
-    return _batch_solve(mesh, vertices, k, mass, method, items)
+    return _batch_solve(mesh, vertices, k, mass, method, items, kind, tri)
 
 
-def batch_hks(mesh: Mesh, vertices: Any, k: int, times: Any, mass: str = "lumped", method: str = "dense",
+def batch_hks(mesh: Mesh | PointCloud, vertices: Any, k: int, times: Any, mass: str = "lumped", method: str = "dense",
               scaled: bool = False, **kwargs: Any):
-    """Heat kernel signatures ``(B, n, t)`` of every mesh of the batch (``k`` eigenpairs each)."""
+    """Heat kernel signatures ``(B, n, t)`` of every mesh of the batch (``k`` eigenpairs each; ``kind``,
+    ``triangulation`` and the other keyword arguments as :func:`batch_spectrum`)."""
     evals, evecs = batch_spectrum(mesh, vertices, k, mass, method, **kwargs)[:2]
     times = jnp.asarray(times, evals.dtype)
     return jax.vmap(lambda w, U: hks(w, U, times, scaled=scaled))(evals, evecs)
 
 
 @functools.lru_cache(maxsize=32)
-def _sharded_program(devices: tuple, k: int, mass: str, method: str, items: tuple):
+def _sharded_program(devices: tuple, k: int, mass: str, method: str, items: tuple, kind: str = "cotan",
+                     tri: Any = None):
     """The jitted ``shard_map`` program of :func:`sharded_spectrum`, built once per device set and options (its
     traces are then cached by ``jit`` per mesh connectivity and batch shape), so a repeated call compiles
     nothing."""
@@ -126,7 +184,7 @@ def _sharded_program(devices: tuple, k: int, mass: str, method: str, items: tupl
 
     def local(mesh, v):
         def one(x):
-            C, M = laplacian(mesh.replace(vertices=x), mass=mass)
+            C, M = _operators(mesh, x, mass, kind, tri)
             return eigsh(C, M, k, method, return_info=True, **kwargs)
 
         # lax.map, not vmap, over a device's slice: a batched dense eigh inside shard_map deadlocked the
@@ -138,8 +196,9 @@ def _sharded_program(devices: tuple, k: int, mass: str, method: str, items: tupl
     return jax.jit(fn), NamedSharding(dmesh, spec)
 
 
-def sharded_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", method: str = "dense",
-                     devices: Any = None, **kwargs: Any):
+def sharded_spectrum(mesh: Mesh | PointCloud, vertices: Any, k: int, mass: str = "lumped", method: str = "dense",
+                     devices: Any = None, *, kind: str = "cotan", mollify_factor: float = 1e-5,
+                     triangulation: Any = None, **kwargs: Any):
     """:func:`batch_spectrum` spread over devices: the batch axis is sharded over a 1-D ``jax.sharding.Mesh``
     (axis ``"batch"``) and each device solves its slice (``jax.shard_map``; ``lax.map`` within a device).
 
@@ -153,6 +212,8 @@ def sharded_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", me
     ----------
     devices : sequence of jax devices, optional
         Default ``jax.devices()``.
+    kind, mollify_factor, triangulation
+        As :func:`batch_spectrum` (one shared triangulation; a :class:`~jaxspectral.PointCloud` ``mesh`` too).
 
     **kwargs
         :func:`jaxspectral.eigsh` options. ``throw`` (default True, as :func:`eigsh`) raises a ``RuntimeError``
@@ -168,6 +229,7 @@ def sharded_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", me
     if method not in ("dense", "shift_invert"):
         raise ValueError(f"sharded_spectrum supports method 'dense' or 'shift_invert'; got {method!r}")
     vertices = _check(mesh, vertices)
+    tri = _fixed_triangulation(mesh, mass, kind, mollify_factor, triangulation)
     devices = tuple(jax.devices() if devices is None else devices)
     nd = len(devices)
     B = vertices.shape[0]
@@ -177,7 +239,7 @@ def sharded_spectrum(mesh: Mesh, vertices: Any, k: int, mass: str = "lumped", me
     throw = bool(kwargs.pop("throw", True))
     return_info = bool(kwargs.pop("return_info", False))
     items = tuple(sorted(kwargs.items()))
-    fn, sharding = _sharded_program(devices, int(k), mass, method, items + (("throw", False),))
+    fn, sharding = _sharded_program(devices, int(k), mass, method, items + (("throw", False),), kind, tri)
     out = fn(mesh, jax.device_put(vertices, sharding))
     if pad:
         # drop the padding without compiling a cross-device gather: assemble the shards on the host

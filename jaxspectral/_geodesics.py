@@ -10,12 +10,26 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 
+from ._errors import MeshError
 from ._factor import factorize_spd
 from ._geometry import _safe_normalize
 from ._mesh import Mesh
 from ._operators import face_gradient, laplacian, vertex_divergence
+from ._pointcloud import PointCloud
 
 __all__ = ["geodesic_distances", "geodesic_error", "cumulative_error_curve"]
+
+
+def _require_mesh(shape, what: str) -> None:
+    """Geodesics need a surface with a gradient operator: a clear error for point clouds (and other types)."""
+    if isinstance(shape, PointCloud):
+        raise MeshError(
+            f"{what} needs a triangle mesh (the heat method needs a gradient operator on faces); got a PointCloud. "
+            "Evaluate maps on the mesh side (match(mesh, cloud) gives p2p_21 onto the mesh, and "
+            "geodesic_error(mesh, p2p_21, gt_21) measures it there), or reconstruct a mesh from the points first"
+        )
+    if not isinstance(shape, Mesh):
+        raise TypeError(f"{what} needs a Mesh; got {type(shape).__name__}")
 
 
 @jax.jit
@@ -55,8 +69,10 @@ def geodesic_distances(
     ------
     MeshError
         ``method="heat"`` on a mesh with a non-manifold edge: use ``method="dijkstra"`` or
-        ``jaxspectral.repair_mesh(mesh, split_nonmanifold=True)``.
+        ``jaxspectral.repair_mesh(mesh, split_nonmanifold=True)``; any method on a
+        :class:`~jaxspectral.PointCloud` (no faces, no gradient operator).
     """
+    _require_mesh(mesh, "geodesic_distances")
     sources = np.atleast_1d(np.asarray(sources, dtype=np.int64))
     n = mesh.n_vertices
     if sources.size and (sources.min() < 0 or sources.max() >= n):
@@ -109,10 +125,19 @@ def geodesic_error(
     ``p2p_21[y]`` and the true one ``gt_21[y]``; the mean over ``y`` divided by ``sqrt(area(mesh1))`` (the
     metric of the functional-maps literature, often reported x1000).
 
+    ``mesh1`` must be a :class:`~jaxspectral.Mesh`; mesh 2 may have been a point cloud (``p2p_21`` then has one
+    entry per point).
+
     Returns
     -------
     float, or (float, (n2,) per-vertex normalised errors) with ``return_per_vertex``.
+
+    Raises
+    ------
+    MeshError
+        If ``mesh1`` is a :class:`~jaxspectral.PointCloud` (see :func:`geodesic_distances`).
     """
+    _require_mesh(mesh1, "geodesic_error")
     p2p_21 = np.asarray(p2p_21, dtype=np.int64)
     gt_21 = np.asarray(gt_21, dtype=np.int64)
     if p2p_21.shape != gt_21.shape:

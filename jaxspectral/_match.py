@@ -1,4 +1,5 @@
-"""The functional-map pipeline in one call: spectra, descriptors, energy fit, refinement."""
+"""The functional-map pipeline in one call: spectra, descriptors, energy fit, refinement (meshes with any Laplacian
+kind, point clouds)."""
 
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from ._errors import MeshError, MeshWarning
 from ._fmaps import (
     _WEIGHT_NAMES,
     FmapData,
+    _orientation_face_terms,
     _scaled_weights,
     descriptor_operators,
     effective_weights,
@@ -29,8 +31,10 @@ from ._fmaps import (
     orientation_operators,
 )
 from ._mesh import Mesh
-from ._operators import laplacian
+from ._operators import LaplacianKind, laplacian
+from ._pointcloud import PointCloud, oriented_point_cloud_triangles
 from ._refine import check_lowpass, icp_refine, zoomout, zoomout_k2, zoomout_lowpass_weights
+from ._spectra import shape_laplacian
 
 __all__ = ["MatchResult", "match"]
 
@@ -82,16 +86,35 @@ def _descriptors(kind, evals, evecs, mass, lm, n_descr, step):
     return normalize_descriptors(_signature_set(kind, evals, evecs, lm, n_descr, step), mass)
 
 
-def _prepare(mesh, lm, *, k_spec, k, k_descr, kind, n_descr, step, orient, normalize):
+def _prepare(mesh, lm, ops, soup, *, k_spec, k, k_descr, kind, n_descr, step, orient, normalize):
     """One mesh's side of :func:`match`, one compiled program: (unit-area) mesh, mass, eigenpairs, descriptors,
-    projected descriptors (k, p), descriptor operators and (if ``orient``) orientation operators."""
-    if normalize:
-        mesh = mesh.replace(vertices=mesh.vertices / jnp.sqrt(mesh.total_area))
-    C, M = laplacian(mesh)
+    projected descriptors (k, p), descriptor operators and (if ``orient``) orientation operators.
+
+    ``ops``: ``None`` for the cotangent Laplacian of ``mesh`` (computed here), else precomputed ``(C, M)`` (intrinsic
+    kinds, point clouds), normalised here to unit total mass (their stiffness is scale-free). ``soup``: a point
+    cloud's oriented triangle soup (t, 3) for its orientation operators (per-face form, divided by 3), else None."""
+    if ops is None:
+        if normalize:
+            mesh = mesh.replace(vertices=mesh.vertices / jnp.sqrt(mesh.total_area))
+        C, M = laplacian(mesh)
+    else:
+        C, M = ops
+        if normalize:
+            area = jnp.sum(M.diag) + 2.0 * jnp.sum(M.offdiag)
+            M = M * (1.0 / area)
+            if orient and soup is not None:  # the orientation operators use the faces' geometry
+                mesh = mesh.replace(points=mesh.points / jnp.sqrt(area))
+            elif orient:
+                mesh = mesh.replace(vertices=mesh.vertices / jnp.sqrt(area))
     ev, U = eigsh(C, M, k_spec)
     d = _descriptors(kind, ev[:k_descr], U[:, :k_descr], M, lm, n_descr, step)
     Uk = U[:, :k]
-    G = orientation_operators(mesh, d, Uk, M) if orient else None
+    G = None
+    if orient and soup is not None:
+        Q, Psi = _orientation_face_terms(mesh.points, soup, d, Uk)  # (t, 3, p), (t, k); no manifold check
+        G = jnp.einsum("fk,fcp,fcl->pkl", Psi, Q, Uk[soup]) / 3.0
+    elif orient:
+        G = orientation_operators(mesh, d, Uk, M)
     return mesh, M, ev, U, d, Uk.T @ (M @ d), descriptor_operators(d, Uk, M), G
 
 
@@ -130,9 +153,28 @@ def _programs(backend: str):
     )
 
 
+def _size(shape: Mesh | PointCloud) -> int:
+    return shape.n_points if isinstance(shape, PointCloud) else shape.n_vertices
+
+
+def _check_shape(shape: Any, name: str) -> None:
+    if not isinstance(shape, Mesh | PointCloud):
+        raise TypeError(f"{name} must be a Mesh or a PointCloud; got {type(shape).__name__}")
+
+
+def _host_operators(shape: Mesh | PointCloud, laplacian_kind: str, mollify_factor: float):
+    """``(C, M)`` computed outside the compiled programs (host flips, neighbourhoods), or ``None`` for the cotangent
+    Laplacian of a mesh (computed inside them)."""
+    if isinstance(shape, PointCloud):  # its own Laplacian, whatever the meshes'
+        return shape_laplacian(shape, "lumped", "robust", mollify_factor)
+    if laplacian_kind == "cotan":
+        return None
+    return shape_laplacian(shape, "lumped", laplacian_kind, mollify_factor)
+
+
 def match(
-    mesh1: Mesh,
-    mesh2: Mesh,
+    mesh1: Mesh | PointCloud,
+    mesh2: Mesh | PointCloud,
     landmarks: Any = None,
     descriptor: Literal["wks", "hks"] = "wks",
     k: int = 35,
@@ -149,8 +191,17 @@ def match(
     nn_dtype: Any = jnp.float32,
     engine: Literal["auto", "jax", "numpy"] = "auto",
     verbose: bool = False,
+    laplacian_kind: LaplacianKind = "cotan",
+    mollify_factor: float = 1e-5,
 ) -> MatchResult:
     """Match two shapes with functional maps: ``fmap_12`` and ``p2p_21`` (mesh 2 -> mesh 1 vertices).
+
+    Either shape may be a :class:`~jaxspectral.PointCloud` (then "vertices" are its points): its basis comes from
+    the point-cloud Laplacian (:func:`jaxspectral.point_cloud_laplacian`, lumped mass, unit total mass when
+    ``area_normalize``). The orientation term needs oriented faces and normals: a cloud uses its triangle soup,
+    consistently oriented (:func:`jaxspectral.oriented_point_cloud_triangles`: Hoppe's normal propagation, outward
+    by signed volume), its per-face terms divided by 3 as in its Laplacian. Maps onto a mesh (``mesh1`` a Mesh)
+    are evaluated with :func:`jaxspectral.geodesic_error` on it as usual; a cloud has no geodesics here.
 
     Pipeline: scale both meshes to unit area (``area_normalize``; maps do not depend on scale, but the energy
     balance does); ``max(k_final, k_descr)`` eigenpairs of each (lumped mass); WKS (or HKS) with ``n_descr``
@@ -200,6 +251,13 @@ def match(
         else ``"jax"``. ``match`` is not differentiable in either engine (p2p maps are discrete): use the functions
         it is built from for gradients.
 
+    laplacian_kind : {"cotan", "intrinsic_delaunay", "robust"}
+        The meshes' Laplacian (:func:`jaxspectral.laplacian`'s ``kind``): ``"robust"`` for non-manifold or badly
+        triangulated meshes. The intrinsic kinds' flips are computed on the host before the compiled stages. Point
+        clouds always get the point-cloud Laplacian, whatever the meshes' kind.
+    mollify_factor : float
+        ``laplacian_kind="robust"`` and point clouds: the relative intrinsic mollification (default 1e-5).
+
     Returns
     -------
     MatchResult
@@ -214,21 +272,28 @@ def match(
                       ("subsample_step", subsample_step)):
         if not isinstance(val, int | np.integer) or val < 1:
             raise ValueError(f"{name} must be a positive int; got {val!r}")
+    if laplacian_kind not in ("cotan", "intrinsic_delaunay", "robust"):
+        raise ValueError(f"unknown laplacian_kind {laplacian_kind!r}; expected 'cotan', 'intrinsic_delaunay' or "
+                         "'robust'")
+    _check_shape(mesh1, "mesh1")
+    _check_shape(mesh2, "mesh2")
     lowpass = check_lowpass(lowpass)
     if not oversample >= 1.0:
         raise ValueError(f"oversample must be >= 1 (mesh 2's basis size relative to mesh 1's); got {oversample}")
-    lm = _check_landmarks(landmarks, mesh1.n_vertices, mesh2.n_vertices)
+    lm = _check_landmarks(landmarks, _size(mesh1), _size(mesh2))
     if refine == "zoomout" and k_final < k:
         raise ValueError(f"k_final = {k_final} is smaller than the fitted map's size k = {k}: ZoomOut only grows maps")
     for mesh, name in ((mesh1, "mesh1"), (mesh2, "mesh2")):
+        if isinstance(mesh, PointCloud):
+            continue
         unref = np.flatnonzero(~mesh.topology.referenced)
         if unref.size:
             raise ValueError(f"{name} has {unref.size} unreferenced vertex(es), e.g. vertex {unref[0]}: zero mass, no "
                              "spectrum; call mesh.remove_unreferenced() first (and renumber landmarks)")
     k_spec = max(zoomout_k2(k_final if refine == "zoomout" else k, oversample), k_descr, k)
     for mesh, name in ((mesh1, "mesh1"), (mesh2, "mesh2")):
-        if k_spec >= mesh.n_vertices:
-            raise ValueError(f"k = {k_spec} eigenpairs requested but {name} has only {mesh.n_vertices} vertices")
+        if k_spec >= _size(mesh):
+            raise ValueError(f"k = {k_spec} eigenpairs requested but {name} has only {_size(mesh)} vertices")
     weights = tuple(float(x) for x in weights) + (0.0,) * (4 - len(weights))
     if len(weights) != 4:
         raise ValueError(f"weights must be (w_descr, w_lap, w_comm[, w_orient]); got {len(weights)} values")
@@ -241,6 +306,8 @@ def match(
         # the orientation term needs consistently oriented edge-manifolds; on other meshes (dirty scans, non-manifold
         # edges) it is undefined: drop it with a warning rather than refuse the pair
         for mesh, name in ((mesh1, "mesh1"), (mesh2, "mesh2")):
+            if isinstance(mesh, PointCloud):
+                continue  # its consistently oriented triangle soup stands in for faces
             try:
                 mesh.topology.require_oriented("the orientation term")
             except MeshError as err:
@@ -257,17 +324,21 @@ def match(
                          f"solver={solver!r}")
     static = {"k_spec": k_spec, "k": k, "k_descr": k_descr, "kind": descriptor, "n_descr": n_descr,
               "step": subsample_step, "orient": bool(weights[3]), "normalize": area_normalize}
+    ops = [_host_operators(mesh, laplacian_kind, mollify_factor) for mesh in (mesh1, mesh2)]
+    soups = [oriented_point_cloud_triangles(mesh.points, mesh.triangles) if isinstance(mesh, PointCloud)
+             and weights[3] > 0 else None for mesh in (mesh1, mesh2)]
     if engine == "numpy":
-        return _match_numpy(mesh1, mesh2, lm, weights, refine, k_final, oversample, lowpass, nn_dtype, verbose, t0,
-                            **static)
+        return _match_numpy(mesh1, mesh2, lm, ops, soups, weights, refine, k_final, oversample, lowpass, nn_dtype,
+                            verbose, t0, **static)
     prepare, fit_stage, refine_stage = _programs(jax.default_backend())
     lms = [None if lm is None else jnp.asarray(lm[:, i]) for i in range(2)]
     present = tuple(w > 0 for w in weights)
     fit_static = {"k": k, "present": present, "nn_dtype": nn_dtype}
     ref_static = {"refine": refine, "k_final": k_final if refine == "zoomout" else k, "oversample": oversample,
                   "nn_dtype": nn_dtype, "lowpass": lowpass if refine == "zoomout" else 0.0}
-    prep1 = jax.block_until_ready(prepare(mesh1, lms[0], **static))
-    prep2 = jax.block_until_ready(prepare(mesh2, lms[1], **static))
+    soups = [None if s is None else jnp.asarray(s) for s in soups]
+    prep1 = jax.block_until_ready(prepare(mesh1, lms[0], ops[0], soups[0], **static))
+    prep2 = jax.block_until_ready(prepare(mesh2, lms[1], ops[1], soups[1], **static))
     (mesh1, M1, ev1, U1, d1, A, X1, G1), (mesh2, M2, ev2, U2, d2, B, X2, G2) = prep1, prep2
     timings["preprocess"] = time.perf_counter() - t0
     if solver == "closed_form":
@@ -299,12 +370,25 @@ def _result(*fields, t0: float, verbose: bool) -> MatchResult:
     return MatchResult(*fields)
 
 
-def _match_numpy(mesh1, mesh2, lm, weights, refine, k_final, oversample, lowpass, nn_dtype, verbose, t0, **static):
+def _scipy_operators(ops):
+    """Precomputed ``(C, M)`` as the NumPy engine's (SciPy CSR stiffness, lumped mass vector) in float64."""
+    if ops is None:
+        return None
+    C, M = ops
+    if M.offdiag.size and bool(jnp.any(M.offdiag != 0)):
+        raise ValueError("the NumPy engine of match needs a lumped (diagonal) mass")
+    return C.to_scipy().astype(np.float64).tocsr(), np.asarray(M.diag, np.float64)
+
+
+def _match_numpy(mesh1, mesh2, lm, ops, soups, weights, refine, k_final, oversample, lowpass, nn_dtype, verbose, t0,
+                 **static):
     """``match`` by the NumPy engine (arguments checked by ``match``); arrays returned as JAX arrays of the
     meshes' dtype."""
     timings: dict[str, float] = {}
-    side1 = _numpy.prepare(mesh1, None if lm is None else lm[:, 0], **static)
-    side2 = _numpy.prepare(mesh2, None if lm is None else lm[:, 1], **static)
+    side1 = _numpy.prepare(mesh1, None if lm is None else lm[:, 0], operators=_scipy_operators(ops[0]),
+                           soup_faces=soups[0], **static)
+    side2 = _numpy.prepare(mesh2, None if lm is None else lm[:, 1], operators=_scipy_operators(ops[1]),
+                           soup_faces=soups[1], **static)
     timings["preprocess"] = time.perf_counter() - t0
     nn = None if nn_dtype is None else np.dtype(nn_dtype)
     C, p2p_fit, w = _numpy.fit(side1, side2, weights, static["k"], nn)
@@ -316,7 +400,7 @@ def _match_numpy(mesh1, mesh2, lm, weights, refine, k_final, oversample, lowpass
     else:
         Cr, p2p = C, p2p_fit
     timings["refine"] = time.perf_counter() - t0 - sum(timings.values())
-    d1, d2 = mesh1.vertices.dtype, mesh2.vertices.dtype  # the dtypes the JAX engine's outputs have
+    d1, d2 = (m.points.dtype if isinstance(m, PointCloud) else m.vertices.dtype for m in (mesh1, mesh2))
     dmap = jnp.result_type(d1, d2)
     arrays = ((Cr, dmap), (p2p, jnp.int32), (C, dmap), (p2p_fit, jnp.int32), (side1.evals, d1), (side1.evecs, d1),
               (side2.evals, d2), (side2.evecs, d2), (side1.descr, d1), (side2.descr, d2))

@@ -34,8 +34,10 @@ from ._geometry import (
     _PREV,
     cotangents_from_squared_lengths,
     face_areas_from_squared_lengths,
+    face_normals,
     squared_edge_lengths,
 )
+from ._operators import _gradient_basis
 from ._refine import _lowpass_ratio, zoomout_k2
 
 #: the shift of ARPACK's shift-invert mode, as ``eigsh``'s default ``sigma``
@@ -86,10 +88,26 @@ def descriptor_operators(descr: np.ndarray, evecs: np.ndarray, mass: np.ndarray)
     return out.reshape(-1, k, k)
 
 
-def orientation_operators(vertices: np.ndarray, faces: np.ndarray, descr: np.ndarray, evecs: np.ndarray) -> np.ndarray:
+def soup_face_terms(vertices: np.ndarray, faces: np.ndarray, descr: np.ndarray, evecs: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """``_orientation_face_terms`` without its check that the faces form an oriented edge-manifold: for a point
+    cloud's consistently oriented triangle soup (:func:`jaxspectral._pointcloud.oriented_point_cloud_triangles`),
+    whose per-face terms are well defined although its edges are non-manifold."""
+    basis, area = _gradient_basis(vertices, faces, np)
+    nrm = face_normals(vertices, faces, np)
+    K = np.matmul(np.cross(basis, nrm[:, None, :]), basis.transpose(0, 2, 1)) * (area / 3.0)[:, None, None]
+    return np.matmul(K, descr[faces]), np.sum(evecs[faces], axis=1)
+
+
+def orientation_operators(vertices: np.ndarray, faces: np.ndarray, descr: np.ndarray, evecs: np.ndarray,
+                          soup: bool = False) -> np.ndarray:
     """Ren et al.'s orientation operators (p, k, k), as :func:`jaxspectral.orientation_operators`, in the
-    per-face form ``out[p] = Psi^T Y_p`` with ``Y_p[f] = sum_c' Q[f, c', p] Phi[v_fc']`` (blocks of faces)."""
-    Q, Psi = _orientation_face_terms(vertices, faces, descr, evecs, np)  # (m, 3, p), (m, k)
+    per-face form ``out[p] = Psi^T Y_p`` with ``Y_p[f] = sum_c' Q[f, c', p] Phi[v_fc']`` (blocks of faces).
+    ``soup``: the faces are a point cloud's oriented soup (no manifold check; see :func:`soup_face_terms`)."""
+    if soup:
+        Q, Psi = soup_face_terms(vertices, faces, descr, evecs)
+    else:
+        Q, Psi = _orientation_face_terms(vertices, faces, descr, evecs, np)  # (m, 3, p), (m, k)
     (m, k), p = Psi.shape, descr.shape[1]
     Qt = Q.transpose(0, 2, 1)  # (m, p, 3)
     acc = np.zeros((k, p * k))
@@ -114,11 +132,23 @@ def smallest_eigenpairs(C: scipy.sparse.csr_matrix, mass: np.ndarray, k: int) ->
 
 
 def prepare(mesh: Any, landmarks: np.ndarray | None, *, k_spec: int, k: int, k_descr: int, kind: str, n_descr: int,
-            step: int, orient: bool, normalize: bool) -> Side:
-    """One mesh's side of :func:`jaxspectral.match` (arguments as its ``_prepare``)."""
-    V = np.asarray(mesh.vertices, np.float64)
-    F = np.asarray(mesh.topology.faces)
-    C, mass = cotangent_laplacian(V, F)
+            step: int, orient: bool, normalize: bool,
+            operators: tuple[scipy.sparse.csr_matrix, np.ndarray] | None = None,
+            soup_faces: np.ndarray | None = None) -> Side:
+    """One mesh's side of :func:`jaxspectral.match` (arguments as its ``_prepare``).
+
+    ``operators``: precomputed ``(C, lumped mass (n,))`` (intrinsic Laplacian kinds, point clouds; scale-free
+    stiffness, the mass normalised here); by default the cotangent Laplacian of ``mesh``. ``soup_faces``: for a
+    point cloud, its oriented triangle soup, whose orientation operators (divided by 3: each triangle lies in up to
+    three fans, as in its Laplacian) stand for a mesh's."""
+    if operators is None:
+        V = np.asarray(mesh.vertices, np.float64)
+        F = np.asarray(mesh.topology.faces)
+        C, mass = cotangent_laplacian(V, F)
+    else:
+        C, mass = operators
+        V = np.asarray(mesh.points if soup_faces is not None else mesh.vertices, np.float64)
+        F = soup_faces if soup_faces is not None else np.asarray(mesh.topology.faces)
     if normalize:  # unit area: the cotangent stiffness is scale-free, the mass scales with the area
         area = np.sum(mass)
         V, mass = V / np.sqrt(area), mass / area
@@ -126,7 +156,11 @@ def prepare(mesh: Any, landmarks: np.ndarray | None, *, k_spec: int, k: int, k_d
     d = _signature_set(kind, evals[:k_descr], evecs[:, :k_descr], landmarks, n_descr, step, np)
     d = _unit_mass_norm(d, scipy.sparse.diags(mass), np)
     Uk = evecs[:, :k]
-    G = orientation_operators(V, F, d, Uk) if orient else None
+    G = None
+    if orient:
+        G = orientation_operators(V, F, d, Uk, soup=soup_faces is not None)
+        if soup_faces is not None:
+            G = G / 3.0
     return Side(mass, evals, evecs, d, Uk.T @ (mass[:, None] * d), descriptor_operators(d, Uk, mass), G)
 
 

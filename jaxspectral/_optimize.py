@@ -73,6 +73,7 @@ from ._mesh import Mesh
 from ._operators import _dirichlet_index, laplacian, lift_interior
 from ._precond import FactorizedPreconditioner
 from ._progress import progress_bar
+from ._robust import IntrinsicTriangulation, intrinsic_triangulation
 from ._sparse import SymmetricSparse
 
 __all__ = [
@@ -421,6 +422,10 @@ class ShapeState(NamedTuple):
         Large steps: ``A = I + lambda L`` and its host factor (handle traced).
     count : Array, int32, shape ()
         Steps taken.
+    triangulation : StaticTriangulation or None
+        The intrinsic Laplacian kinds: the edge flips the step replays (static pytree data, no leaves: a new one
+        retraces the jitted step, the same one reuses it), recomputed on the host by
+        :meth:`ShapeOptimizer.retriangulate`; None for the cotangent Laplacian.
     """
 
     params: Array
@@ -429,6 +434,28 @@ class ShapeState(NamedTuple):
     precond: Any
     system: Any
     count: Array
+    triangulation: Any = None
+
+
+@jax.tree_util.register_pytree_node_class
+class StaticTriangulation:
+    """An :class:`~jaxspectral.IntrinsicTriangulation` as a pytree without leaves (its hashable content is the
+    tree's static structure), so that a :class:`ShapeState` carrying it passes through ``jit``."""
+
+    __slots__ = ("triangulation",)
+
+    def __init__(self, triangulation: IntrinsicTriangulation):
+        self.triangulation = triangulation
+
+    def tree_flatten(self):
+        return (), self.triangulation
+
+    @classmethod
+    def tree_unflatten(cls, aux, children):
+        return cls(aux)
+
+    def __repr__(self) -> str:
+        return f"StaticTriangulation({self.triangulation!r})"
 
 
 class StepInfo(NamedTuple):
@@ -487,7 +514,7 @@ class ShapeOptimizer:
         ``lambda`` of ``I + lambda L``.
     large_steps_laplacian : {"uniform", "cotangent"}
         ``L``: combinatorial, or largesteps' cotangent Laplacian of the initial mesh.
-    method, boundary, mass, vjp, guard, eig_tol, maxiter, free, fixed
+    method, boundary, mass, vjp, guard, eig_tol, maxiter, free, fixed, laplacian_kind, mollify_factor
         See :func:`optimize_shape`.
 
     Notes
@@ -497,7 +524,10 @@ class ShapeOptimizer:
     decay and the scale are traced, so nothing recompiles); ``refresh(state)`` (host) refactorises the LOBPCG
     preconditioner at the current vertices; ``vertices(state)`` gives the positions. ``scale`` multiplies the
     optimiser's updates (for Adam, a learning-rate factor; used by the flip rejection of :func:`optimize_shape`).
-    The free mask applies to the positions: ``vertices = v0 + free * (x(params) - v0)``.
+    The free mask applies to the positions: ``vertices = v0 + free * (x(params) - v0)``. With an intrinsic
+    ``laplacian_kind`` the state carries the edge flips (computed on the host at ``init``); the step replays them
+    (gradients through the flipped lengths); ``retriangulate(state)`` (host) recomputes them at the current
+    vertices, and ``needs_retriangulation(state)`` says when the replayed ones stopped being Delaunay.
 
     Examples
     --------
@@ -519,7 +549,16 @@ class ShapeOptimizer:
                  parameterization: str = "vertices", large_steps_lambda: float = 10.0,
                  large_steps_laplacian: str = "uniform", method: str = "auto", boundary: str = "neumann",
                  mass: str = "lumped", vjp: str = "truncated", guard: int = 10, eig_tol: float | None = None,
-                 maxiter: int = 200, free: Any = None, fixed: Any = None, grad_clip: float | None = None):
+                 maxiter: int = 200, free: Any = None, fixed: Any = None, grad_clip: float | None = None,
+                 laplacian_kind: str = "cotan", mollify_factor: float = 1e-5):
+        if laplacian_kind not in ("cotan", "intrinsic_delaunay", "robust"):
+            raise ValueError(f"laplacian_kind must be 'cotan', 'intrinsic_delaunay' or 'robust'; got "
+                             f"{laplacian_kind!r}")
+        if laplacian_kind != "cotan" and boundary == "dirichlet":
+            raise ValueError(f"boundary='dirichlet' needs laplacian_kind='cotan' (the Dirichlet operators are "
+                             f"cotangent ones); got {laplacian_kind!r}")
+        self.laplacian_kind = laplacian_kind
+        self.mollify_factor = float(mollify_factor)
         self.mesh = mesh
         self.loss_fn = loss_fn
         v0 = mesh.vertices
@@ -564,9 +603,40 @@ class ShapeOptimizer:
         self._keep: list[Any] = []  # host objects whose factors the states refer to
 
     # -- host --------------------------------------------------------------------------------------------------
-    def _operators(self, v: Array) -> tuple[SymmetricSparse, SymmetricSparse]:
+    def _operators(self, v: Array, triangulation: Any = None) -> tuple[SymmetricSparse, SymmetricSparse]:
+        if self.laplacian_kind != "cotan":
+            tri = triangulation.triangulation if isinstance(triangulation, StaticTriangulation) else triangulation
+            return laplacian(self.mesh.replace(vertices=v), mass=self.mass, kind=self.laplacian_kind,
+                             mollify_factor=self.mollify_factor, triangulation=tri)
         C, M = laplacian(self.mesh.replace(vertices=v), mass=self.mass)
         return (C, M) if self.interior is None else (C.restrict(self.interior), M.restrict(self.interior))
+
+    def _triangulation(self, v: Any) -> StaticTriangulation | None:
+        """Host: the intrinsic flips at positions ``v`` (None for the cotangent Laplacian)."""
+        if self.laplacian_kind == "cotan":
+            return None
+        mesh = self.mesh.replace(vertices=jnp.asarray(np.asarray(v), self.dtype))
+        return StaticTriangulation(intrinsic_triangulation(mesh, self.laplacian_kind, self.mollify_factor))
+
+    def needs_retriangulation(self, state: ShapeState) -> bool:
+        """Host: whether the flips ``state`` replays are no longer those of its vertices' intrinsic Delaunay
+        triangulation (an intrinsic edge with cotangent weight ``< -1e-6``, or a replayed flip across a quad that
+        is no longer convex); always False for the cotangent Laplacian."""
+        if state.triangulation is None:
+            return False
+        tri = state.triangulation.triangulation
+        v = np.asarray(self.vertices(state), np.float64)
+        return tri.delaunay_violations(v) > 0 or tri.invalid_flips(v) > 0
+
+    def retriangulate(self, state: ShapeState) -> ShapeState:
+        """Host: recompute the intrinsic flips at the current vertices (no-op for the cotangent Laplacian). The
+        jitted step retraces for a triangulation it has not seen (its flip record is static); the optimiser state
+        and the warm start carry over (the eigenproblem's size does not change); LOBPCG's preconditioner is
+        refactorised."""
+        if state.triangulation is None:
+            return state
+        state = state._replace(triangulation=self._triangulation(self.vertices(state)))
+        return self.refresh(state)  # the LOBPCG preconditioner of the new operator (no-op otherwise)
 
     def cold_block(self) -> Array | None:
         """The LOBPCG start block of :meth:`init` (fixed random, (n_unknowns, b)); None without LOBPCG."""
@@ -588,19 +658,20 @@ class ShapeOptimizer:
             params = to_differential(v, system)
         else:
             params = v
+        tri = self._triangulation(v)
         precond = None
         if self.use_lobpcg:
-            precond = FactorizedPreconditioner.build(*self._operators(v))
+            precond = FactorizedPreconditioner.build(*self._operators(v, tri))
             self._keep.append(precond)
         return ShapeState(params, self.optimizer.init(params), self.cold_block(), precond, system,
-                          jnp.zeros((), jnp.int32))
+                          jnp.zeros((), jnp.int32), tri)
 
     def refresh(self, state: ShapeState) -> ShapeState:
         """Host: refactorise the LOBPCG preconditioner ``C + s M`` at the current vertices (no-op without
         LOBPCG). A new handle, same structure: the jitted step does not recompile."""
         if not self.use_lobpcg:
             return state
-        precond = FactorizedPreconditioner.build(*self._operators(self.vertices(state)))
+        precond = FactorizedPreconditioner.build(*self._operators(self.vertices(state), state.triangulation))
         self._keep = [o for o in self._keep if not isinstance(o, FactorizedPreconditioner)] + [precond]
         return state._replace(precond=precond)
 
@@ -615,12 +686,12 @@ class ShapeOptimizer:
         """Vertex positions (n, 3) of ``state`` (a solve with large steps)."""
         return self._positions(state.params, state.system)
 
-    def _objective(self, params, block, precond, system, decay):
+    def _objective(self, params, block, precond, system, decay, triangulation=None):
         v = self._positions(params, system)
         if self.n_eig is None:
             loss, metrics = self.loss_fn(v, None, None, decay)
             return loss, (metrics, block, jnp.asarray(0), jnp.asarray(True), jnp.zeros(0, self.dtype), v)
-        C, M = self._operators(v)
+        C, M = self._operators(v, triangulation)
         kw: dict[str, Any] = dict(vjp=self.vjp, return_info=True, throw=False, tol=self.eig_tol)
         if self.use_lobpcg:
             kw.update(x0=block, preconditioner=precond, guard=self.guard, maxiter=self.maxiter)
@@ -647,7 +718,7 @@ class ShapeOptimizer:
         decay = jnp.asarray(decay, self.dtype)
         grad_fn = jax.value_and_grad(self._objective, has_aux=True)
         (loss, (metrics, new_block, iters, conv, evals, v)), g = grad_fn(state.params, state.block, state.precond,
-                                                                         state.system, decay)
+                                                                         state.system, decay, state.triangulation)
         vertex_params = state.system is None
         if vertex_params:
             g = g * self.free
@@ -659,7 +730,8 @@ class ShapeOptimizer:
         q_min, n_flip, n_deg = _quality_stats(v, self._faces, self._cross0)
         v_next = jax.lax.stop_gradient(self._positions(params, state.system))
         n_flip_next = _quality_stats(v_next, self._faces, self._cross0)[1]
-        new = ShapeState(params, opt_state, new_block, state.precond, state.system, state.count + 1)
+        new = ShapeState(params, opt_state, new_block, state.precond, state.system, state.count + 1,
+                         state.triangulation)
         return new, StepInfo(loss, metrics, evals, iters, conv, q_min, n_flip, n_deg, n_flip_next)
 
 
@@ -688,6 +760,9 @@ def optimize_shape(
     decay_target: float = 0.05,
     grad_clip: float | None = None,
     reject_flips: bool = False,
+    laplacian_kind: str = "cotan",
+    mollify_factor: float = 1e-5,
+    retriangulate: str | int = "auto",
     tol: float | None = None,
     tol_metric: str = "eig_error",
     patience: int | None = None,
@@ -757,6 +832,21 @@ def optimize_shape(
         final error 0.0069 against 0.0061 at 1k, 0.0072-0.0074 against 0.0064 at 4k and 0.029 against 0.013 at
         16k, because faces that flip and recover mid-run are refused too; without it one 4k run ended with 2
         flipped faces out of 7984.
+    laplacian_kind : {"cotan", "intrinsic_delaunay", "robust"}
+        The Laplacian of the spectrum (:func:`jaxspectral.laplacian`'s ``kind``): ``"robust"`` for non-manifold or
+        badly triangulated meshes (Neumann boundary only). ``mollify_factor`` as there.
+    retriangulate : "auto", "never" or int
+        Intrinsic kinds: when to recompute the edge flips on the host (outside the jitted step). The step replays
+        the flips of the state's triangulation, so within a step the matrices are smooth functions of the
+        positions and the gradient is exact; a step can move the vertices to where those flips are no longer the
+        Delaunay ones (negative weights reappear: the replayed operator is an intrinsic, non-Delaunay Laplacian of
+        the new surface, while ``laplacian(kind=...)`` would flip further). ``"auto"`` (default): after every step,
+        recompute the flips when :meth:`ShapeOptimizer.needs_retriangulation` (a host replay, cheap next to the
+        eigensolve); ``N``: every ``N`` steps; ``"never"``: keep the initial flips. Each new triangulation retraces
+        and recompiles the step (its flip record is static), so the number of recomputations is reported as
+        ``metrics["retriangulated"]`` (1 on the steps after which the flips were recomputed). The Delaunay
+        stiffness is continuous where the combinatorics change, the lumped mass is not: the loss can jump slightly
+        there.
     tol, tol_metric : early stop when ``metrics[tol_metric] <= tol``.
     patience : int, optional
         Early stop when the loss has not improved for this many steps.
@@ -786,7 +876,10 @@ def optimize_shape(
     opt = ShapeOptimizer(mesh, loss_fn, k=k, optimizer=optimizer, lr=lr, parameterization=parameterization,
                          large_steps_lambda=large_steps_lambda, large_steps_laplacian=large_steps_laplacian,
                          method=method, boundary=boundary, mass=mass, vjp=vjp, guard=guard, eig_tol=eig_tol,
-                         maxiter=maxiter, free=free, fixed=fixed, grad_clip=grad_clip)
+                         maxiter=maxiter, free=free, fixed=fixed, grad_clip=grad_clip, laplacian_kind=laplacian_kind,
+                         mollify_factor=mollify_factor)
+    if not (retriangulate in ("auto", "never") or (isinstance(retriangulate, int) and retriangulate >= 1)):
+        raise ValueError(f"retriangulate must be 'auto', 'never' or a positive int; got {retriangulate!r}")
     step_fn = jax.jit(opt.step)
     dtype = opt.dtype
     schedule = decay_schedule(steps, decay_target)
@@ -825,13 +918,22 @@ def optimize_shape(
                 break
             # the block of the current point, rejected step or not
             state = new_state if not rejected else state._replace(block=new_state.block)
+            retri = False
+            if state.triangulation is not None and retriangulate != "never":
+                if isinstance(retriangulate, int):
+                    due = (i + 1) % retriangulate == 0
+                else:
+                    due = opt.needs_retriangulation(state)
+                if due:
+                    state, retri = opt.retriangulate(state), True
+            record["retriangulated"] = float(retri)
             evals_last = np.asarray(info.evals) if opt.n_eig is not None else None
             done = i + 1
             rec["loss"].append(loss_f)
             rec["iters"].append(record["solver_iterations"])
             rec["conv"].append(record["converged"])
             rec["time"].append(dt)
-            for key in (*info.metrics, "decay", "rejected"):
+            for key in (*info.metrics, "decay", "rejected", "retriangulated"):
                 mrec.setdefault(key, []).append(record[key])
             for key in qrec:
                 qrec[key].append(record[key])

@@ -21,9 +21,9 @@ Differences from robust_laplacian (v1.1.0):
   sum), which is not translation invariant; here the centre is the mean of the ``k + 1`` points;
 - its neighbour order and local triangulation depend on the input order (nanoflann ties, an angular sweep
   with perturbations); here the neighbours are ordered by (squared distance, lexicographic rank of the
-  coordinates), the triangulation is Qhull's Delaunay triangulation of that ordered neighbourhood, and the
-  whole mesh stage runs on the points in lexicographic order, so permuting the input permutes the operator
-  exactly;
+  coordinates), the fan is that of the exact Delaunay triangulation of the projected neighbourhood
+  (cocircular ties broken by that order), and the whole mesh stage runs on the points in lexicographic order,
+  so permuting the input permutes the operator exactly;
 - its local triangulation is an angular sweep with tolerances; ours is the exact Delaunay triangulation of
   the projected neighbourhood.
 
@@ -33,16 +33,19 @@ eigensolvers.
 
 from __future__ import annotations
 
-import warnings
+import os
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 import scipy.spatial
 from jaxtyping import Array, Float
 
-from ._errors import MeshError, MeshWarning
+from ._errors import MeshError
+from ._io import read_points
 from ._mesh import Mesh
 from ._robust import (
     IntrinsicTriangulation,
@@ -53,15 +56,22 @@ from ._robust import (
     intrinsic_laplacian,
 )
 from ._sparse import SparsityPattern, SymmetricSparse
+from ._topology import Topology
 
-__all__ = ["PointCloud", "PointCloudTriangulation", "point_cloud_triangles", "point_cloud_triangulation",
-           "point_cloud_laplacian"]
+__all__ = ["load_point_cloud", "PointCloud", "PointCloudTriangulation", "point_cloud_triangles",
+           "point_cloud_triangulation", "point_cloud_laplacian"]
 
 #: a neighbourhood is collinear (no tangent plane, no fan) when its second covariance eigenvalue is below this
 #: fraction of the largest
 COLLINEAR_RTOL = 1e-10
 #: two points closer than this fraction of the bounding-box diagonal are duplicates (an error)
 DUPLICATE_RTOL = 1e-12
+#: a neighbour whose projection is closer to the centre's than this fraction of the farthest one (squared) is left
+#: out of the centre's fan (it projects onto the centre)
+PROJECTED_RTOL = 1e-20
+#: turning (pseudo-)angles this close count as equal in the hull march: collinear inverted neighbours, i.e.
+#: neighbours cocircular with the centre
+ANGLE_TIE = 1e-12
 
 
 def _listify(seq, limit: int = 8) -> str:
@@ -109,17 +119,22 @@ def _knn(p: np.ndarray, k: int) -> np.ndarray:
     the coordinate differences (the same floats whatever the input order)."""
     n = p.shape[0]
     tree = scipy.spatial.cKDTree(p)
-    extra = min(n - 1 - k, 4)
+    extra = min(n - 1 - k, 1)
     out = np.empty((n, k), np.int64)
     todo = np.arange(n)
     while todo.size:
         q = k + 1 + extra
-        _, idx = tree.query(p[todo], k=q)
+        _, idx = tree.query(p[todo], k=q, workers=-1)
         idx = idx.reshape(todo.size, q)
-        d2 = np.sum((p[idx] - p[todo, None, :]) ** 2, axis=2)
-        order = np.lexsort((idx, d2), axis=1)  # by squared distance, then index
-        idx = np.take_along_axis(idx, order, axis=1)
-        d2 = np.take_along_axis(d2, order, axis=1)
+        diff = p[idx] - p[todo, None, :]
+        d2 = np.einsum("nkj,nkj->nk", diff, diff)
+        # by squared distance, then index: most rows are in that order already (the tree's), sort the others
+        ok = np.all((d2[:, 1:] > d2[:, :-1]) | ((d2[:, 1:] == d2[:, :-1]) & (idx[:, 1:] > idx[:, :-1])), axis=1)
+        bad = np.flatnonzero(~ok)
+        if bad.size:
+            order = np.lexsort((idx[bad], d2[bad]), axis=1)
+            idx[bad] = np.take_along_axis(idx[bad], order, axis=1)
+            d2[bad] = np.take_along_axis(d2[bad], order, axis=1)
         # the k-th neighbour is settled unless a point tied with it might lie beyond the query
         open_ = (d2[:, -1] <= d2[:, k]) & (q < n)
         done = ~open_
@@ -142,41 +157,80 @@ def _check_duplicates(p: np.ndarray, nbrs: np.ndarray, order: np.ndarray) -> Non
         )
 
 
+#: rows of the vectorised fan computation per block (bounds its (rows, k) temporaries)
+FAN_BLOCK = 16384
+
+
 def _fans(p: np.ndarray, nbrs: np.ndarray) -> np.ndarray:
     """The union of the local Delaunay fans, (t, 3) indices into ``p``, each row ``(centre, a, b)``
-    counter-clockwise in the centre's tangent frame; centres in index order."""
-    n, k = nbrs.shape
-    hood = np.concatenate([p[:, None, :], p[nbrs]], axis=1)  # (n, k + 1, 3), the point first
-    mean = hood.mean(axis=1, keepdims=True)
-    x = hood - mean
-    cov = np.einsum("nki,nkj->nij", x, x)
-    lam, vec = np.linalg.eigh(cov)  # ascending: vec[..., 0] is the normal
-    rel = hood - hood[:, :1, :]
-    uv = np.stack([np.einsum("nki,ni->nk", rel, vec[:, :, 2]), np.einsum("nki,ni->nk", rel, vec[:, :, 1])], axis=2)
-    collinear = lam[:, 1] <= COLLINEAR_RTOL * lam[:, 2]
-    out = []
-    for i in range(n):
-        if collinear[i]:
-            continue
-        try:
-            tri = scipy.spatial.Delaunay(uv[i])
-        except scipy.spatial.QhullError:
-            continue
-        s = tri.simplices
-        s = s[np.any(s == 0, axis=1)]
-        if s.shape[0] == 0:
-            continue
-        # rotate each triangle so the centre (local index 0) comes first, keeping its orientation
-        pos = np.argmax(s == 0, axis=1)
-        s = np.stack([s[np.arange(s.shape[0]), (pos + j) % 3] for j in range(3)], axis=1)
-        a, b = uv[i][s[:, 1]], uv[i][s[:, 2]]  # the centre is at the origin
-        cw = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0] < 0
-        s[cw] = s[cw][:, [0, 2, 1]]
-        glob = np.concatenate([[i], nbrs[i]])[s]
-        out.append(glob)
-    if not out:
+    counter-clockwise in the centre's tangent frame; centres in index order.
+
+    The fan of a centre is the set of triangles of the 2-D Delaunay triangulation of its projected neighbourhood
+    that contain it. Computed for all centres at once, without a per-point triangulation: under the inversion
+    ``w = x / |x|^2`` about the centre, circles through the centre become lines and their interiors the half-planes
+    away from it, so ``(centre, a, b)`` is Delaunay exactly when ``w_a w_b`` is an edge of the convex hull of the
+    inverted neighbours with the centre on the hull's side. The hulls are traced by a gift-wrapping march
+    vectorised over the centres (a few steps each: a fan has ~6 triangles), in blocks of ``FAN_BLOCK`` centres.
+    Cocircular neighbours (collinear after the inversion) are all kept in the fan, which stays a Delaunay
+    triangulation.
+    """
+    n = nbrs.shape[0]
+    out = [_fans_block(p, nbrs[s:s + FAN_BLOCK], np.arange(s, min(n, s + FAN_BLOCK)))
+           for s in range(0, n, FAN_BLOCK)]
+    out = [o for o in out if o.size]
+    return np.concatenate(out) if out else np.zeros((0, 3), np.int64)
+
+
+def _fans_block(p: np.ndarray, nbrs: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    b, k = nbrs.shape
+    hood = np.concatenate([p[centres, None, :], p[nbrs]], axis=1)  # (b, k + 1, 3), the point first
+    x = hood - hood.mean(axis=1, keepdims=True)
+    lam, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", x, x))  # ascending: vec[..., 0] is the normal
+    rel = hood[:, 1:, :] - hood[:, :1, :]
+    u = np.einsum("nki,ni->nk", rel, vec[:, :, 2])
+    v = np.einsum("nki,ni->nk", rel, vec[:, :, 1])
+    r2 = u * u + v * v
+    ok = r2 > PROJECTED_RTOL * np.max(r2, axis=1, keepdims=True)  # a neighbour projecting onto the centre: left out
+    inv = np.where(ok, 1.0 / np.where(ok, r2, 1.0), 0.0)
+    wu, wv = u * inv, v * inv  # the inverted neighbours
+    rows = np.arange(b)
+    start = np.argmax(np.where(ok, wu * wu + wv * wv, -1.0), axis=1)  # the farthest is on the hull
+    cur = start.copy()
+    du, dv = -wv[rows, start], wu[rows, start]  # counter-clockwise tangent of the hull there
+    active = (lam[:, 1] > COLLINEAR_RTOL * lam[:, 2]) & ok[rows, start]
+    tails, heads, owners = [], [], []
+    for _ in range(k):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        c = cur[idx]
+        cu, cv = wu[idx, c], wv[idx, c]
+        qu, qv = wu[idx] - cu[:, None], wv[idx] - cv[:, None]
+        cr = du[idx, None] * qv - dv[idx, None] * qu
+        dt = du[idx, None] * qu + dv[idx, None] * qv
+        # the counter-clockwise turn from the last hull edge as a pseudo-angle in [0, 4): monotone in the angle
+        # in [0, 2 pi), cheaper than atan2
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = dt / (np.abs(dt) + np.abs(cr))
+        ang = np.where(cr >= 0, 1.0 - r, 3.0 + r)
+        d2 = qu * qu + qv * qv
+        ang = np.where(~ok[idx] | (d2 == 0), np.inf, ang)
+        tie = ang <= ang.min(axis=1, keepdims=True) + ANGLE_TIE
+        nxt = np.argmin(np.where(tie, d2, np.inf), axis=1)  # among collinear candidates, the nearest
+        tails.append(c)
+        heads.append(nxt)
+        owners.append(idx)
+        du[idx], dv[idx] = wu[idx, nxt] - cu, wv[idx, nxt] - cv
+        cur[idx] = nxt
+        active[idx[nxt == start[idx]]] = False
+    if not tails:
         return np.zeros((0, 3), np.int64)
-    return np.concatenate(out)
+    a, h, r = np.concatenate(tails), np.concatenate(heads), np.concatenate(owners)
+    au, av, bu, bv = wu[r, a], wv[r, a], wu[r, h], wv[r, h]
+    inner = (bu - au) * (-av) - (bv - av) * (-au) > 0  # the centre on the hull's side of the edge
+    r, a, h = r[inner], a[inner], h[inner]
+    tri = np.stack([centres[r], nbrs[r, a], nbrs[r, h]], axis=1)
+    return tri[np.argsort(r, kind="stable")]
 
 
 def point_cloud_triangles(points: Any, n_neighbors: int = 30) -> np.ndarray:
@@ -214,13 +268,23 @@ def point_cloud_triangles(points: Any, n_neighbors: int = 30) -> np.ndarray:
     -----
     The tangent plane of a point is spanned by the two leading principal directions of its ``k + 1``-point
     neighbourhood centred on its mean. A *collinear* neighbourhood (second covariance eigenvalue
-    ``<= 1e-10`` times the largest) has no tangent plane and contributes no fan; so does one whose projection
-    is degenerate for Qhull, or one where the point projects inside a neighbour's position. A planar
+    ``<= 1e-10`` times the largest) has no tangent plane and contributes no fan; a neighbour that projects onto
+    the point itself is left out of its fan. Cocircular neighbours (a regular grid) are all kept in the fan (a
+    valid Delaunay fan; the triangulation there is not unique, so neither is the mass). A planar
     neighbourhood is the ideal case. A neighbourhood that is nearly isotropic (a blob, or ``k`` much larger
     than the sampling of a thin part) has an ill-defined normal: the result is deterministic but not
     stable under rotation there.
     """
     p = _check_points(points, n_neighbors)
+    soup_sorted, order = _sorted_soup(p, int(n_neighbors))
+    # fans in the centres' input order (stable: within a fan, counter-clockwise from the nearest neighbour)
+    soup = order[soup_sorted]
+    soup = soup[np.argsort(soup[:, 0], kind="stable")]
+    return np.ascontiguousarray(soup, dtype=np.int32)
+
+
+def _sorted_soup(p: np.ndarray, n_neighbors: int) -> tuple[np.ndarray, np.ndarray]:
+    """The soup of checked points ``p`` in the labels of ``p[order]`` (``order`` their lexicographic order)."""
     order = _lex_order(p)
     ps = p[order]
     same = np.flatnonzero(np.all(ps[1:] == ps[:-1], axis=1))  # exact duplicates are consecutive here
@@ -239,10 +303,7 @@ def point_cloud_triangles(points: Any, n_neighbors: int = 30) -> np.ndarray:
             f"point(s) {_listify(lost)} lie in no local triangle: their neighbourhoods are degenerate (collinear, "
             f"or the point projects onto a neighbour); use more neighbours, or drop or jitter these points"
         )
-    # fans in the centres' input order (stable: within a fan, Qhull's order of the lexicographic problem)
-    soup = order[soup_sorted]
-    soup = soup[np.argsort(soup[:, 0], kind="stable")]
-    return np.ascontiguousarray(soup, dtype=np.int32)
+    return soup_sorted, order
 
 
 # -- the triangulation record ---------------------------------------------------------------------------------------
@@ -305,9 +366,10 @@ class PointCloudTriangulation:
 
 
 def _soup_mesh(points_sorted: np.ndarray, soup_sorted: np.ndarray) -> Mesh:
-    with warnings.catch_warnings():  # the soup has duplicate faces and non-manifold edges by construction
-        warnings.simplefilter("ignore", MeshWarning)
-        return Mesh(points_sorted, soup_sorted)
+    """The soup as a mesh, without :class:`Mesh`'s validation: the soup has duplicate faces and non-manifold
+    edges and vertices by construction (nothing to report), and its faces are valid indices without repeats."""
+    topo = Topology.from_faces(soup_sorted, points_sorted.shape[0])
+    return Mesh.tree_unflatten(topo, (jnp.asarray(points_sorted),))
 
 
 def _soup_triangulation(mesh: Mesh, factor: float) -> IntrinsicTriangulation:
@@ -349,26 +411,27 @@ def point_cloud_triangulation(
     MeshError, ValueError, TypeError
         As :func:`point_cloud_triangles`; ``ValueError`` for a negative or non-finite ``mollify_factor``.
     """
-    if triangles is None:
+    factor = _check_kind("robust", mollify_factor)
+    if triangles is None:  # the soup straight in the sorted labels the mesh stage runs on
         p = _check_points(points, n_neighbors)
-        soup = point_cloud_triangles(p, n_neighbors)
+        ss, order = _sorted_soup(p, int(n_neighbors))
+        soup = order[ss]
+        soup = np.ascontiguousarray(soup[np.argsort(soup[:, 0], kind="stable")], np.int32)
         k: int | None = int(n_neighbors)
     else:
         p = _check_points(points, 2)
         soup = np.asarray(triangles)
         if soup.ndim != 2 or soup.shape[1] != 3 or not np.issubdtype(soup.dtype, np.integer):
             raise MeshError(f"triangles must be an integer array of shape (t, 3); got {soup.dtype} {soup.shape}")
-        soup = np.ascontiguousarray(soup, np.int32)
+        soup = np.array(soup, np.int32)
+        order = _lex_order(p)
+        inv = np.empty(order.size, np.int64)
+        inv[order] = np.arange(order.size)
+        ss = inv[soup]
         k = None
-    order = _lex_order(p)
-    inv = np.empty(order.size, np.int64)
-    inv[order] = np.arange(order.size)
-    factor = _check_kind("robust", mollify_factor)
-    ss = np.sort(inv[soup], axis=1)  # orientation plays no part in the tufted cover: sorted triples
+    ss = np.sort(ss, axis=1)  # orientation plays no part in the tufted cover: sorted triples
     ss = ss[np.lexsort((ss[:, 2], ss[:, 1], ss[:, 0]))]  # a canonical face order, copies consecutive
-    mesh = _soup_mesh(p[order], ss)
-    intr = _soup_triangulation(mesh, factor)
-    soup = soup.copy()
+    intr = _soup_triangulation(_soup_mesh(p[order], ss), factor)
     soup.setflags(write=False)
     return PointCloudTriangulation(soup, order, intr, k)
 
@@ -496,7 +559,7 @@ class PointCloud:
         if t.ndim != 2 or t.shape[1] != 3 or (t.size and (t.min() < 0 or t.max() >= p.shape[0])):
             raise MeshError(f"triangles must be indices into the points, shape (t, 3); got shape {t.shape}")
         t.setflags(write=False)
-        dt = p.dtype if p.dtype in (np.float32, np.float64) else jnp.result_type(float)
+        dt = jax.dtypes.canonicalize_dtype(p.dtype if p.dtype in (np.float32, np.float64) else float)
         object.__setattr__(self, "points", jnp.asarray(p, dtype=dt))
         object.__setattr__(self, "n_neighbors", int(n_neighbors))
         object.__setattr__(self, "triangles", t)
@@ -559,3 +622,114 @@ class _Static:
         return (isinstance(other, _Static) and other.key == self.key
                 and np.array_equal(other.triangles, self.triangles))
 
+
+
+# -- consistent orientation of the soup ----------------------------------------------------------------------------
+
+
+def oriented_point_cloud_triangles(points: Any, triangles: np.ndarray) -> np.ndarray:
+    """The soup with consistently oriented triangles (host, NumPy): outward for a closed surface.
+
+    Each fan of :func:`point_cloud_triangles` is oriented counter-clockwise in its centre's tangent frame, whose
+    normal sign is arbitrary. Here each centre gets the normal ``n_i`` (the sum of its fan's triangle normals);
+    the signs are made consistent by Hoppe et al.'s (1992) propagation along a minimum spanning tree of the soup's
+    edges weighted by ``1 - |n_i . n_j|`` (one tree per connected component), the fans of flipped centres are
+    reversed, and each component's global sign is chosen so that its soup has a non-negative signed volume (outward
+    normals, as a closed mesh's counter-clockwise faces seen from outside).
+
+    Parameters
+    ----------
+    points : array_like, float, shape (n, 3)
+    triangles : np.ndarray, int, shape (t, 3)
+        A soup ``(centre, a, b)`` from :func:`point_cloud_triangles` (fans grouped by centre).
+
+    Returns
+    -------
+    np.ndarray, int32, shape (t, 3)
+        The same triangles, ``(centre, b, a)`` where the centre's fan was reversed.
+
+    Notes
+    -----
+    On an open or non-orientable surface the orientation is only as consistent as the surface allows (a Moebius
+    strip has none), and the global sign of an open component is the one of its (open) signed volume. Used by
+    :func:`jaxspectral.match` for the orientation term of a point cloud.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64)
+    n = p.shape[0]
+    normals = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
+    nrm = np.zeros((n, 3))
+    np.add.at(nrm, t[:, 0], normals)
+    length = np.linalg.norm(nrm, axis=1, keepdims=True)
+    nrm = nrm / np.where(length > 0, length, 1.0)
+    # the soup's edges between centres and their fan neighbours, weighted by the normals' disagreement
+    i = np.concatenate([t[:, 0], t[:, 0]])
+    j = np.concatenate([t[:, 1], t[:, 2]])
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    key = np.unique(lo * n + hi)
+    lo, hi = key // n, key % n
+    w = 1.0 - np.abs(np.sum(nrm[lo] * nrm[hi], axis=1)) + 1e-12  # > 0: zero weights are no edges to SciPy
+    graph = scipy.sparse.coo_matrix((w, (lo, hi)), shape=(n, n)).tocsr()
+    tree = scipy.sparse.csgraph.minimum_spanning_tree(graph)
+    tree = tree + tree.T
+    n_comp, labels = scipy.sparse.csgraph.connected_components(tree, directed=False)
+    sign = np.zeros(n)
+    for c in range(n_comp):
+        root = int(np.flatnonzero(labels == c)[0])
+        order, pred = scipy.sparse.csgraph.breadth_first_order(tree, root, directed=False)
+        sign[root] = 1.0
+        # in breadth-first order every parent is settled before its children
+        dots = np.sum(nrm[order[1:]] * nrm[pred[order[1:]]], axis=1)
+        rel = np.where(dots < 0, -1.0, 1.0)
+        for v, par, r in zip(order[1:], pred[order[1:]], rel, strict=True):
+            sign[v] = sign[par] * r
+    flip = sign[t[:, 0]] < 0
+    out = t.copy()
+    out[flip] = out[flip][:, [0, 2, 1]]
+    # the global sign per component: a non-negative signed volume
+    vol = np.einsum("ij,ij->i", p[out[:, 0]], np.cross(p[out[:, 1]], p[out[:, 2]]))
+    comp_vol = np.bincount(labels[out[:, 0]], weights=vol, minlength=n_comp)
+    rev = comp_vol[labels[out[:, 0]]] < 0
+    out[rev] = out[rev][:, [0, 2, 1]]
+    return np.ascontiguousarray(out, dtype=np.int32)
+
+
+def load_point_cloud(path: str | os.PathLike, n_neighbors: int = 30, *, dtype: Any = None) -> PointCloud:
+    """Read a point cloud: a point file, or the vertices of a mesh file (its faces ignored), in file order.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        ``.xyz`` / ``.pts`` / ``.txt`` / ``.csv`` / ``.asc``: text, ``x y z`` first on each line (further columns,
+        e.g. normals, colours or intensity, are ignored; ``#`` comments; an optional first line with the point
+        count). Anything trimesh reads (``.ply`` with vertices only, ``.off`` with zero faces, or a mesh file:
+        then its vertices, faces ignored).
+    n_neighbors : int
+        Neighbourhood size of the cloud's triangle soup (:class:`~jaxspectral.PointCloud`).
+    dtype : optional
+        Dtype of the positions (default: float64 when x64 is enabled, else float32).
+
+    Returns
+    -------
+    PointCloud
+        Point ``i`` is the ``i``-th point (or vertex) of the file.
+
+    Raises
+    ------
+    FileNotFoundError
+        If the file does not exist.
+    MeshError
+        If the file holds no points, a malformed line, a non-finite coordinate, duplicate points, or too few
+        points for ``n_neighbors`` (see :func:`~jaxspectral.point_cloud_triangles`).
+
+    Examples
+    --------
+    >>> import os, tempfile, numpy as np
+    >>> import jaxspectral as js
+    >>> p = np.random.default_rng(0).normal(size=(200, 3))
+    >>> path = os.path.join(tempfile.mkdtemp(), "cloud.xyz")
+    >>> np.savetxt(path, p)
+    >>> js.load_point_cloud(path, n_neighbors=10).n_points
+    200
+    """
+    return PointCloud(read_points(path, dtype=dtype), n_neighbors=n_neighbors)

@@ -270,22 +270,28 @@ def _mollify_np(le: np.ndarray, face_edges: np.ndarray, factor: float) -> np.nda
     return le + eps
 
 
+#: ``3 f + (k + 1) % 3 - (3 f + k)`` per corner ``k``: the next corner of a face in flat corner ids
+_NEXT_STEP = np.array([1, 1, -2])
+
+
 def _edge_angles(v: np.ndarray, tail: np.ndarray, tip: np.ndarray, opp: np.ndarray) -> np.ndarray:
     """robust_laplacian's angle of the face with opposite vertex ``opp`` around edge ``tail -> tip``
-    (geometry-central's ``Vector3::buildTangentBasis`` of the edge vector, ``atan2`` of the unit out-vector)."""
-    d = v[tip] - v[tail]
-    u = d / np.linalg.norm(d, axis=1, keepdims=True)
-    test = np.zeros_like(u)
-    swap = np.abs(u[:, 0]) > 0.9
-    test[~swap, 0] = 1.0
-    test[swap, 1] = 1.0
-    x = np.cross(test, u)
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    y = np.cross(u, x)
-    y /= np.linalg.norm(y, axis=1, keepdims=True)
-    out = v[opp] - v[tail]
-    out /= np.linalg.norm(out, axis=1, keepdims=True)
-    return np.arctan2(np.sum(y * out, axis=1), np.sum(x * out, axis=1))
+    (geometry-central's ``Vector3::buildTangentBasis`` of the edge vector, ``atan2`` of the out-vector; the basis
+    ``x = unit(test x u)``, ``y = u x x`` is orthonormal, and ``atan2`` needs no unit out-vector)."""
+    vt = v[tail]
+    d = v[tip] - vt
+    u0, u1, u2 = (d / np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]).T
+    swap = np.abs(u0) > 0.9
+    # x = test x u with test = e_x, or e_y where u is near e_x
+    x0 = np.where(swap, u2, 0.0)
+    x1 = np.where(swap, 0.0, -u2)
+    x2 = np.where(swap, -u0, u1)
+    s = 1.0 / np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    x0, x1, x2 = x0 * s, x1 * s, x2 * s
+    o0, o1, o2 = (v[opp] - vt).T
+    ox = x0 * o0 + x1 * o1 + x2 * o2
+    oy = (u1 * x2 - u2 * x1) * o0 + (u2 * x0 - u0 * x2) * o1 + (u0 * x1 - u1 * x0) * o2  # y = u x x
+    return np.arctan2(oy, ox)
 
 
 def _tufted_cover(v: np.ndarray, topology: Topology, stacked: bool = False
@@ -314,7 +320,23 @@ def _tufted_cover(v: np.ndarray, topology: Topology, stacked: bool = False
     if nm.any():
         ang = np.zeros(h.size)
         hn = h[nm]
-        ang[nm] = _edge_angles(v, tail[edge_of[nm]], tip[edge_of[nm]], f[hn // 3, hn % 3])
+        if stacked:  # copies of a face are consecutive equal rows: one angle per distinct face and edge
+            head = np.ones(m, bool)
+            head[1:] = np.any(f[1:] != f[:-1], axis=1)
+            rep = np.maximum.accumulate(np.where(head, np.arange(m), 0))
+            key = 3 * rep[hn // 3] + hn % 3  # the same corner of the first copy
+            en = edge_of[nm]
+            # within an edge the corners are ordered by face, so the copies' corners are adjacent
+            new = np.ones(hn.size, bool)
+            new[1:] = (key[1:] != key[:-1]) | (en[1:] != en[:-1])
+            src_pos = np.maximum.accumulate(np.where(new, np.arange(hn.size), 0))
+            sel = np.flatnonzero(new)
+            a = _edge_angles(v, tail[en[sel]], tip[en[sel]], f[hn[sel] // 3, hn[sel] % 3])
+            full = np.empty(hn.size)
+            full[sel] = a
+            ang[nm] = full[src_pos]
+        else:
+            ang[nm] = _edge_angles(v, tail[edge_of[nm]], tip[edge_of[nm]], f[hn // 3, hn % 3])
         if stacked:
             fi0, ki0 = h // 3, h % 3
             tie = np.where(f[fi0, (ki0 + 1) % 3] == tail[edge_of], fi0, -fi0)
@@ -323,10 +345,11 @@ def _tufted_cover(v: np.ndarray, topology: Topology, stacked: bool = False
         perm = np.lexsort((tie, -ang, edge_of))
         h = h[perm]
     pos = np.arange(h.size)
-    start, end = ptr[edge_of], ptr[edge_of + 1]
-    nxt = np.where(pos + 1 < end, pos + 1, start)
+    nxt = pos + 1
+    last = ptr[1:] - 1  # the last corner of each edge's group wraps round to its first
+    nxt[last] = ptr[:-1]
     fi, ki = h // 3, h % 3
-    along = f[fi, (ki + 1) % 3] == tail[edge_of]
+    along = f.reshape(-1)[h + _NEXT_STEP[ki]] == np.repeat(tail, counts)
     front = 3 * fi + ki
     back = 3 * (fi + m) + _BACK[ki]
     s_true = np.where(along, front, back)

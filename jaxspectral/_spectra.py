@@ -14,10 +14,45 @@ from jaxtyping import Array, Float
 from ._eigsh import Method, eigsh
 from ._mesh import Mesh
 from ._operators import LaplacianKind, MassType, dirichlet_laplacian, laplacian, lift_interior
+from ._pointcloud import PointCloud, PointCloudTriangulation, point_cloud_laplacian
 from ._robust import IntrinsicTriangulation
 
-__all__ = ["dirichlet_spectrum", "spectrum"]
+__all__ = ["dirichlet_spectrum", "spectrum", "shape_laplacian"]
 
+
+def shape_laplacian(
+    shape: Mesh | PointCloud,
+    mass: MassType = "lumped",
+    kind: LaplacianKind = "cotan",
+    mollify_factor: float = 1e-5,
+    triangulation: IntrinsicTriangulation | PointCloudTriangulation | None = None,
+):
+    """Stiffness and mass of a mesh (:func:`laplacian`) or of a point cloud (:func:`point_cloud_laplacian`).
+
+    A :class:`PointCloud` has one Laplacian, the point-cloud one (the robust Laplacian of its triangle soup, lumped
+    mass): ``kind`` must be ``"cotan"`` (the default, read as "the shape's own") or ``"robust"``, ``mass`` must be
+    ``"lumped"``, ``triangulation`` a :class:`PointCloudTriangulation` (needed inside ``jit``/``grad``).
+
+    Raises
+    ------
+    ValueError
+        For a point cloud with ``kind="intrinsic_delaunay"`` or a mass other than ``"lumped"``.
+    TypeError
+        For a triangulation of the wrong type.
+    """
+    if isinstance(shape, PointCloud):
+        if kind not in ("cotan", "robust"):
+            raise ValueError(f"kind={kind!r} needs faces; a PointCloud has the point-cloud Laplacian only (leave kind "
+                             "at its default or pass 'robust')")
+        if mass != "lumped":
+            raise ValueError(f"mass={mass!r}: the point-cloud Laplacian has a lumped (diagonal) mass only")
+        if triangulation is not None and not isinstance(triangulation, PointCloudTriangulation):
+            raise TypeError("a PointCloud takes a PointCloudTriangulation (jaxspectral.point_cloud_triangulation or "
+                            f"cloud.triangulation()); got {type(triangulation).__name__}")
+        return point_cloud_laplacian(shape, mollify_factor=mollify_factor, triangulation=triangulation)
+    if isinstance(triangulation, PointCloudTriangulation):
+        raise TypeError("a PointCloudTriangulation belongs to a PointCloud; for a Mesh pass an IntrinsicTriangulation")
+    return laplacian(shape, mass=mass, kind=kind, mollify_factor=mollify_factor, triangulation=triangulation)
 
 
 def dirichlet_spectrum(
@@ -63,21 +98,25 @@ def dirichlet_spectrum(
 
 
 def spectrum(
-    mesh: Mesh,
+    mesh: Mesh | PointCloud,
     k: int,
     mass: MassType = "lumped",
     method: Method = "auto",
     *,
     kind: LaplacianKind = "cotan",
     mollify_factor: float = 1e-5,
-    triangulation: IntrinsicTriangulation | None = None,
+    triangulation: IntrinsicTriangulation | PointCloudTriangulation | None = None,
     **kwargs: Any,
 ) -> tuple[Float[Array, " k"], Float[Array, "n k"]]:
-    """The ``k`` smallest Laplace-Beltrami eigenpairs of a mesh: :func:`laplacian` then :func:`eigsh`.
+    """The ``k`` smallest Laplace-Beltrami eigenpairs of a mesh or point cloud: :func:`laplacian` then :func:`eigsh`.
 
     Differentiable with respect to ``mesh.vertices``; ``kind``, ``mollify_factor`` and ``triangulation`` go to
     :func:`laplacian` (``kind="robust"`` for non-manifold meshes; inside ``grad``/``jit`` the intrinsic kinds need
     a ``triangulation`` from :func:`intrinsic_triangulation`), other keyword arguments to :func:`eigsh`.
+
+    A :class:`PointCloud` gets its point-cloud Laplacian (:func:`point_cloud_laplacian`, lumped mass; ``kind`` left
+    at its default or ``"robust"``): differentiable with respect to ``cloud.points`` for its fixed neighbourhoods;
+    inside ``grad``/``jit`` pass ``triangulation=cloud.triangulation()`` computed outside.
 
     Unreferenced vertices (used by no face: zero mass, no eigenproblem there) are left out of the solve and get
     zero rows in ``evecs`` (``evecs.T @ M @ evecs = I`` still holds); ``Mesh`` warned about them when it was built.
@@ -90,7 +129,9 @@ def spectrum(
     >>> evecs.shape
     (642, 9)
     """
-    C, M = laplacian(mesh, mass=mass, kind=kind, mollify_factor=mollify_factor, triangulation=triangulation)
+    C, M = shape_laplacian(mesh, mass=mass, kind=kind, mollify_factor=mollify_factor, triangulation=triangulation)
+    if isinstance(mesh, PointCloud):  # every point has positive mass
+        return eigsh(C, M, k, method, **kwargs)
     referenced = mesh.topology.referenced
     if referenced.all():
         return eigsh(C, M, k, method, **kwargs)

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+import scipy.linalg
 
 import jaxspectral as js
 from jaxspectral import _optimize as jo
@@ -357,3 +358,76 @@ def test_large_steps_keeps_planar_and_fixed_vertices():
     assert res.history.metrics["eig_error"][-1] < res.history.metrics["eig_error"][0]
     with pytest.raises(ValueError, match="parameterization"):
         jo.optimize_shape(sq, _eigenvalue_loss_fn(target, k), 1, k=k, parameterization="sobolev")
+
+
+# -- the robust (intrinsic Delaunay) Laplacian: flips recomputed outside the jitted step ------------------------------
+
+
+@pytest.fixture(scope="module")
+def rough_sphere():
+    """A jittered icosphere(1) (every vertex moved radially and tangentially): many intrinsic flips, which change
+    as the shape moves."""
+    m = js.shapes.icosphere(1)
+    rng = np.random.default_rng(4)
+    v = np.asarray(m.vertices) * (1 + 0.15 * rng.standard_normal((m.n_vertices, 1)))
+    return js.Mesh(v + 0.08 * rng.standard_normal(v.shape), m.faces)
+
+
+def _robust_evals(mesh, v, n):
+    """The first ``n`` eigenvalues of the robust Laplacian at ``v`` with fresh flips (SciPy, dense)."""
+    C, M = js.laplacian(mesh.replace(vertices=jnp.asarray(v)), kind="robust")
+    return scipy.linalg.eigh(C.to_scipy().toarray(), M.to_scipy().toarray(), eigvals_only=True)[:n]
+
+
+def test_shape_optimizer_robust_laplacian_retriangulates(rough_sphere):
+    """``laplacian_kind="robust"``: the step replays the state's flips (one compilation per triangulation);
+    recomputing them on the host whenever a step made them non-Delaunay keeps every evaluated operator the
+    robust Laplacian of its positions (eigenvalues equal fresh flips' there)."""
+    mesh, k = rough_sphere, 4
+    target = js.spectrum(js.shapes.icosphere(1), k + 1, method="dense")[0]
+    so = jo.ShapeOptimizer(mesh, _eigenvalue_loss_fn(target, k), k=k, optimizer=optax.adam(3e-2), method="dense",
+                           laplacian_kind="robust")
+    step = jax.jit(so.step)
+    state = so.init()
+    assert isinstance(state.triangulation, jo.StaticTriangulation)
+    t0 = state.triangulation.triangulation
+    assert t0 == js.intrinsic_triangulation(mesh, "robust") and t0.n_flips > 0
+    n_retri, losses = 0, []
+    for _ in range(2):
+        v = np.asarray(so.vertices(state))
+        state, info = step(state)
+        losses.append(float(info.loss))
+        np.testing.assert_allclose(np.asarray(info.evals), _robust_evals(mesh, v, k + 1), rtol=1e-6, atol=1e-9)
+        if so.needs_retriangulation(state):
+            state = so.retriangulate(state)
+            n_retri += 1
+            assert not so.needs_retriangulation(state)
+    assert n_retri >= 1 and losses[-1] < losses[0]
+    assert t0.delaunay_violations(np.asarray(so.vertices(state))) > 0  # the initial flips went stale
+    with pytest.raises(ValueError, match="laplacian_kind"):
+        jo.ShapeOptimizer(mesh, _eigenvalue_loss_fn(target, k), k=k, laplacian_kind="cot")
+    with pytest.raises(ValueError, match="dirichlet"):
+        jo.ShapeOptimizer(mesh, _eigenvalue_loss_fn(target, k), k=k, laplacian_kind="robust", boundary="dirichlet")
+
+
+@pytest.mark.slow
+def test_optimize_shape_robust_laplacian_policies(rough_sphere):
+    """The driver's ``retriangulate`` policies: ``"auto"`` recomputes the flips when needed (reported per step),
+    ``"never"`` keeps the initial ones."""
+    mesh, k = rough_sphere, 4
+    target = js.spectrum(js.shapes.icosphere(1), k + 1, method="dense")[0]
+    loss_fn = _eigenvalue_loss_fn(target, k)
+    res = jo.optimize_shape(mesh, loss_fn, 6, k=k, optimizer=optax.adam(3e-2), method="dense",
+                            laplacian_kind="robust")
+    retri = res.history.metrics["retriangulated"]
+    assert retri.shape == (6,) and retri.sum() >= 1 and res.history.loss[-1] < res.history.loss[0]
+    never = jo.optimize_shape(mesh, loss_fn, 6, k=k, optimizer=optax.adam(3e-2), method="dense",
+                              laplacian_kind="robust", retriangulate="never")
+    assert never.history.metrics["retriangulated"].sum() == 0
+    t0 = js.intrinsic_triangulation(mesh, "robust")
+    assert t0.delaunay_violations(np.asarray(never.mesh.vertices)) > 0
+    every = jo.optimize_shape(mesh, loss_fn, 4, k=k, optimizer=optax.adam(3e-2), method="dense",
+                              laplacian_kind="robust", retriangulate=2)
+    np.testing.assert_array_equal(every.history.metrics["retriangulated"], [0, 1, 0, 1])
+    with pytest.raises(ValueError, match="retriangulate"):
+        jo.optimize_shape(mesh, loss_fn, 2, k=k, method="dense", laplacian_kind="robust", retriangulate=0)
