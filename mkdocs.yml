@@ -85,10 +85,12 @@ nav:
       - Functional maps: functional-maps.md
       - Shape optimisation: shape-optimisation.md
       - Real-world inputs: real-world-inputs.md
+      - Learning on surfaces: learning.md
   - Notebooks:
       - Descriptors: notebooks/descriptors.ipynb
       - "Functional maps: cat → lion": notebooks/functional_maps.ipynb
       - Shape optimisation: notebooks/shape_optimisation.ipynb
+      - Deep functional maps: notebooks/deep_functional_maps.ipynb
   - Command line: cli.md
   - Benchmarks: benchmarks.md
   - API reference:
@@ -104,3 +106,4 @@ nav:
       - jaxspectral.shapes: api/shapes.md
       - jaxspectral.datasets: api/datasets.md
       - jaxspectral.plot: api/plot.md
+      - jaxspectral.nn: api/nn.md

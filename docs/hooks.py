@@ -25,7 +25,7 @@ from mkdocs.structure.files import File, Files
 log = logging.getLogger("mkdocs.hooks.jaxspectral")
 
 ROOT = Path(__file__).resolve().parents[1]
-SUBMODULES = ("shapes", "datasets", "plot")
+SUBMODULES = ("shapes", "datasets", "plot", "nn")
 #: methods of the JAX pytree protocol: public for JAX, not for users
 PROTOCOL_METHODS = {"tree_flatten", "tree_unflatten"}
 #: public constants whose module has no docstring for them yet, described on their API page instead

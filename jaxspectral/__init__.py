@@ -1,6 +1,7 @@
 """jaxspectral: differentiable spectral geometry on triangle meshes, in JAX."""
 
 from . import datasets as datasets
+from . import nn as nn
 from . import shapes as shapes
 from ._batch import batch_hks as batch_hks
 from ._batch import batch_laplacian as batch_laplacian
@@ -44,6 +45,7 @@ from ._eigvjp import attach_vjp as attach_vjp
 from ._errors import MeshError as MeshError
 from ._errors import MeshWarning as MeshWarning
 from ._fmaps import FmapData as FmapData
+from ._fmaps import bijectivity as bijectivity
 from ._fmaps import descriptor_operators as descriptor_operators
 from ._fmaps import descriptor_preservation as descriptor_preservation
 from ._fmaps import effective_weights as effective_weights
@@ -68,6 +70,7 @@ from ._geometry import squared_edge_lengths as squared_edge_lengths
 from ._geometry import vertex_normals as vertex_normals
 from ._io import from_trimesh as from_trimesh
 from ._io import load_mesh as load_mesh
+from ._io import read_points as read_points
 from ._io import save_mesh as save_mesh
 from ._io import to_trimesh as to_trimesh
 from ._largesteps import DifferentialSystem as DifferentialSystem
@@ -103,6 +106,7 @@ from ._optimize import OptimizeHistory as OptimizeHistory
 from ._optimize import OptimizeResult as OptimizeResult
 from ._optimize import ShapeOptimizer as ShapeOptimizer
 from ._optimize import ShapeState as ShapeState
+from ._optimize import StaticTriangulation as StaticTriangulation
 from ._optimize import StepInfo as StepInfo
 from ._optimize import adam_init as adam_init
 from ._optimize import adam_update as adam_update
@@ -126,6 +130,8 @@ from ._optimize import volume_change as volume_change
 from ._optimize import wks_loss as wks_loss
 from ._pointcloud import PointCloud as PointCloud
 from ._pointcloud import PointCloudTriangulation as PointCloudTriangulation
+from ._pointcloud import load_point_cloud as load_point_cloud
+from ._pointcloud import oriented_point_cloud_triangles as oriented_point_cloud_triangles
 from ._pointcloud import point_cloud_laplacian as point_cloud_laplacian
 from ._pointcloud import point_cloud_triangles as point_cloud_triangles
 from ._pointcloud import point_cloud_triangulation as point_cloud_triangulation
@@ -143,6 +149,7 @@ from ._robust import intrinsic_triangulation as intrinsic_triangulation
 from ._sparse import SparsityPattern as SparsityPattern
 from ._sparse import SymmetricSparse as SymmetricSparse
 from ._spectra import dirichlet_spectrum as dirichlet_spectrum
+from ._spectra import shape_laplacian as shape_laplacian
 from ._spectra import spectrum as spectrum
 from ._topology import Topology as Topology
 

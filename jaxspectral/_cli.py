@@ -1,5 +1,5 @@
-"""The ``jaxspectral`` command line: ``spectrum`` (eigenvalues of a mesh file or built-in shape), ``match``
-(functional-map correspondence between two mesh files) and ``demo``."""
+"""The ``jaxspectral`` command line: ``spectrum`` (eigenvalues of a mesh file, point file or built-in shape),
+``match`` (functional-map correspondence between two mesh or point files) and ``demo``."""
 
 from __future__ import annotations
 
@@ -21,13 +21,37 @@ def _setup(dtype: str) -> None:
     jax.config.update("jax_enable_x64", dtype == "float64")
 
 
-def _load_file(path: str, dtype: str, strict: bool = False):
-    """``load_mesh``, its ``MeshWarning`` s (one per kind of defect) printed as ``jaxspectral: warning: ...``."""
+def _is_point_file(path: str) -> bool:
+    """A text point file (by extension), or a file trimesh reads without faces (``.ply`` / ``.off`` points)."""
+    import trimesh
+
+    from ._io import TEXT_POINT_FORMATS
+
+    if path.lower().endswith(TEXT_POINT_FORMATS):
+        return True
+    if not os.path.exists(path):
+        return False
+    try:
+        loaded = trimesh.load(path, process=False)
+    except Exception:  # unreadable: load_mesh reports it
+        return False
+    return isinstance(loaded, trimesh.PointCloud) or (isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) == 0
+                                                      and len(loaded.vertices) > 0)
+
+
+def _load_file(path: str, dtype: str, strict: bool = False, as_cloud: bool = False, n_neighbors: int = 30):
+    """``load_mesh`` (or ``load_point_cloud`` for a point file, or a mesh file with ``as_cloud``), its
+    ``MeshWarning`` s (one per kind of defect) printed as ``jaxspectral: warning: ...``."""
     import jaxspectral as js
+
+    from ._pointcloud import load_point_cloud
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", js.MeshWarning)
-        mesh = js.load_mesh(path, strict=strict, dtype=dtype)
+        if as_cloud or _is_point_file(path):
+            mesh = load_point_cloud(path, n_neighbors, dtype=dtype)
+        else:
+            mesh = js.load_mesh(path, strict=strict, dtype=dtype)
     for w in caught:
         if issubclass(w.category, js.MeshWarning):
             print(f"jaxspectral: warning: {path}: {w.message}", file=sys.stderr)
@@ -40,7 +64,9 @@ def _load(args):
     import jaxspectral as js
 
     if args.mesh is not None:
-        return _load_file(args.mesh, args.dtype, args.strict), args.mesh
+        return _load_file(args.mesh, args.dtype, args.strict, args.point_cloud, args.n_neighbors), args.mesh
+    if args.point_cloud:
+        raise ValueError("--point-cloud needs a file (the built-in shapes are meshes)")
     mesh = js.shapes.by_name(args.shape, args.resolution, dtype=args.dtype)
     return mesh, f"shapes.{args.shape}" + (f"({args.resolution})" if args.resolution is not None else "()")
 
@@ -49,24 +75,38 @@ def _spectrum(args) -> int:
     import jaxspectral as js
 
     _setup(args.dtype)
+    _check_n_neighbors(args.n_neighbors)
     mesh, name = _load(args)
-    n_all = mesh.n_vertices
+    cloud = isinstance(mesh, js.PointCloud)
+    kind = _laplacian_kind(args.laplacian, cloud, name)
+    if cloud and args.mass != "lumped":
+        raise ValueError(f"{name} is a point cloud: its Laplacian has a lumped mass only (drop --mass {args.mass})")
+    n_all = mesh.n_points if cloud else mesh.n_vertices
     kept = None
-    if not mesh.topology.referenced.all():  # zero mass, no spectrum: solve on the used vertices, rows kept below
+    if not cloud and not mesh.topology.referenced.all():  # zero mass, no spectrum: solve on the used vertices
         mesh, kept = mesh.remove_unreferenced()
     t0 = time.perf_counter()
-    evals, evecs, info = js.spectrum(mesh, args.k, mass=args.mass, method=args.method, kind=args.laplacian,
-                                     return_info=True)
+    if cloud:  # spectrum(cloud) is eigsh of its Laplacian; the mass gives the area
+        C, M = js.point_cloud_laplacian(mesh)
+        evals, evecs, info = js.eigsh(C, M, args.k, args.method, return_info=True)
+    else:
+        evals, evecs, info = js.spectrum(mesh, args.k, mass=args.mass, method=args.method, kind=kind,
+                                         return_info=True)
     evals = np.asarray(evals)
     evecs = np.asarray(evecs)
     dt = time.perf_counter() - t0
-    print(f"# {name}: {n_all} vertices, {mesh.n_faces} faces, area {float(mesh.total_area):.6g}")
+    if cloud:
+        print(f"# {name}: point cloud of {n_all} points ({mesh.n_neighbors} neighbours, {mesh.triangles.shape[0]} "
+              f"triangles in its local Delaunay fans), area {float(M.diag.sum()):.6g}")
+    else:
+        print(f"# {name}: {n_all} vertices, {mesh.n_faces} faces, area {float(mesh.total_area):.6g}")
     if kept is not None:
         print(f"# {n_all - kept.size} unreferenced vertices left out of the eigenproblem (eigenvectors are 0 there)")
         lifted = np.zeros((n_all, evecs.shape[1]), evecs.dtype)
         lifted[kept] = evecs
         evecs = lifted
-    print(f"# first {args.k} eigenvalues of C phi = lambda M phi (laplacian={args.laplacian}, mass={args.mass}, "
+    label = "pointcloud" if cloud else kind
+    print(f"# first {args.k} eigenvalues of C phi = lambda M phi (laplacian={label}, mass={args.mass}, "
           f"method={args.method}, "
           f"{args.dtype}), max relative residual {float(np.max(np.asarray(info.residuals))):.2e}, {dt:.2f} s")
     for i, lam in enumerate(evals):
@@ -78,6 +118,25 @@ def _spectrum(args) -> int:
             np.savetxt(args.out, evals)
         print(f"# wrote {args.out}")
     return 0
+
+
+def _check_n_neighbors(k: int) -> None:
+    if k < 2:
+        raise ValueError(f"--n-neighbors must be >= 2; got {k}")
+
+
+def _laplacian_kind(choice: str | None, cloud: bool, name: str) -> str:
+    """The ``kind`` for :func:`jaxspectral.spectrum`: ``--laplacian`` (default cotan) for a mesh; a point cloud has
+    the point-cloud Laplacian (``pointcloud``, or robust: the same operator) only."""
+    if not cloud:
+        if choice == "pointcloud":
+            raise ValueError(f"--laplacian pointcloud: {name} is a mesh; pass --point-cloud to use its vertices as a "
+                             "point cloud")
+        return choice or "cotan"
+    if choice not in (None, "pointcloud", "robust"):
+        raise ValueError(f"--laplacian {choice}: {name} is a point cloud (no faces); its Laplacian is the point-cloud "
+                         "one (--laplacian pointcloud, the default for point files)")
+    return "robust"
 
 
 def _read_index_file(path: str, what: str, columns: int) -> np.ndarray:
@@ -121,12 +180,21 @@ def _match(args) -> int:
         out_dir = os.path.dirname(os.path.abspath(args.out))
         if not os.path.isdir(out_dir):
             raise ValueError(f"--out {args.out!r}: directory {out_dir!r} does not exist")
+    _check_n_neighbors(args.n_neighbors)
     t0 = time.perf_counter()
-    mesh_a = _load_file(args.mesh_a, args.dtype, args.strict)
-    mesh_b = _load_file(args.mesh_b, args.dtype, args.strict)
-    n_a, n_b = mesh_a.n_vertices, mesh_b.n_vertices
-    print(f"# A = {args.mesh_a}: {n_a} vertices, {mesh_a.n_faces} faces")
-    print(f"# B = {args.mesh_b}: {n_b} vertices, {mesh_b.n_faces} faces")
+    mesh_a = _load_file(args.mesh_a, args.dtype, args.strict, args.point_cloud in ("A", "AB"), args.n_neighbors)
+    mesh_b = _load_file(args.mesh_b, args.dtype, args.strict, args.point_cloud in ("B", "AB"), args.n_neighbors)
+    for shape, label, path in ((mesh_a, "A", args.mesh_a), (mesh_b, "B", args.mesh_b)):
+        if isinstance(shape, js.PointCloud):
+            print(f"# {label} = {path}: point cloud of {shape.n_points} points ({shape.n_neighbors} neighbours)")
+        else:
+            print(f"# {label} = {path}: {shape.n_vertices} vertices, {shape.n_faces} faces")
+    # the meshes' Laplacian; point clouds always get theirs
+    laplacian_kind = "cotan" if args.laplacian in (None, "pointcloud") else args.laplacian
+    n_a, n_b = (s.n_points if isinstance(s, js.PointCloud) else s.n_vertices for s in (mesh_a, mesh_b))
+    if args.gt is not None and isinstance(mesh_a, js.PointCloud):
+        raise ValueError(f"--gt: A = {args.mesh_a} is a point cloud, and the geodesic error is measured on A's "
+                         "surface (heat-method geodesics need faces); pass A as a mesh")
     landmarks = None
     if args.landmarks is not None:
         landmarks = _read_index_file(args.landmarks, "landmarks", 2)
@@ -160,7 +228,8 @@ def _match(args) -> int:
           + (f" to {k_final} functions of A" if refine == "zoomout" else ""), flush=True)
     options = {} if args.oversample is None else {"oversample": args.oversample}
     res = js.match(mesh_a, mesh_b, landmarks=landmarks, descriptor=args.descriptor, k=args.k, refine=refine,
-                   k_final=k_final, n_descr=args.n_descr, k_descr=args.k_descr, engine=args.engine, **options)
+                   k_final=k_final, n_descr=args.n_descr, k_descr=args.k_descr, engine=args.engine,
+                   laplacian_kind=laplacian_kind, **options)
     labels = {"preprocess": "eigenpairs, descriptors", "spectra": "eigenpairs of A and B", "descriptors": "descriptors",
               "fit": "functional map fit", "refine": f"refinement ({args.refine})"}
     for key, seconds in res.timings.items():  # the stages js.match reports, in its order
@@ -302,16 +371,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="jaxspectral", description="Differentiable spectral geometry in JAX.")
     sub = parser.add_subparsers(dest="command", required=True)
-    sp = sub.add_parser("spectrum", help="print the first k Laplace-Beltrami eigenvalues of a mesh")
+    sp = sub.add_parser("spectrum", help="print the first k Laplace-Beltrami eigenvalues of a mesh or point cloud")
     src = sp.add_mutually_exclusive_group(required=True)
-    src.add_argument("mesh", nargs="?", help="mesh file (OFF, OBJ, PLY, STL, ...)")
+    src.add_argument("mesh", nargs="?", help="mesh file (OFF, OBJ, PLY, STL, ...) or point file (.xyz, .pts, .txt, "
+                     "or .ply / .off without faces: the point-cloud Laplacian)")
     src.add_argument("--shape", choices=NAMES, help="built-in shape instead of a file")
     sp.add_argument("--resolution", type=int, default=None, help="resolution of the built-in shape")
     sp.add_argument("-k", type=int, default=10, help="number of eigenvalues (default 10)")
-    sp.add_argument("--laplacian", choices=["cotan", "intrinsic_delaunay", "robust"], default="cotan",
-                    help="cotangent Laplacian of the faces as given (default), of their intrinsic Delaunay "
-                    "triangulation (libigl's), or robust: Sharp & Crane's tufted intrinsic Delaunay Laplacian "
-                    "(robust_laplacian's, with mollification 1e-5; any mesh, non-manifold included)")
+    sp.add_argument("--laplacian", choices=["cotan", "intrinsic_delaunay", "robust", "pointcloud"], default=None,
+                    help="meshes: cotangent Laplacian of the faces as given (cotan, the default), of their intrinsic "
+                    "Delaunay triangulation (libigl's), or robust: Sharp & Crane's tufted intrinsic Delaunay "
+                    "Laplacian (robust_laplacian's, with mollification 1e-5; any mesh, non-manifold included). "
+                    "Point clouds: pointcloud (their only one, the default): Sharp & Crane's point-cloud Laplacian")
+    sp.add_argument("--point-cloud", action="store_true",
+                    help="use the file's vertices as a point cloud (faces ignored); point files are clouds anyway")
+    sp.add_argument("--n-neighbors", type=int, default=30, metavar="K",
+                    help="point clouds: neighbours of each point's local Delaunay fan (default 30)")
     sp.add_argument("--mass", choices=["lumped", "voronoi", "fem"], default="lumped")
     sp.add_argument("--method", choices=["auto", "dense", "shift_invert", "lobpcg"], default="auto")
     sp.add_argument("--dtype", choices=["float64", "float32"], default="float64")
@@ -321,11 +396,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="reject duplicate faces, non-manifold edges/vertices and zero-area faces (default: warn "
                     "and compute the spectrum of the faces as given, as libigl does)")
     mt = sub.add_parser(
-        "match", help="point-to-point map between two meshes with functional maps",
-        description="Match mesh B to mesh A: descriptors, a functional map fit, refinement, and a vertex map "
-        "from B to A (line y of --out: the 0-based vertex of A matched to vertex y of B).")
-    mt.add_argument("mesh_a", metavar="A", help="mesh file of shape A (the map's target: indices refer to A)")
-    mt.add_argument("mesh_b", metavar="B", help="mesh file of shape B (one output line per vertex of B)")
+        "match", help="point-to-point map between two meshes or point clouds with functional maps",
+        description="Match shape B to shape A: descriptors, a functional map fit, refinement, and a vertex map "
+        "from B to A (line y of --out: the 0-based vertex of A matched to vertex y of B). Either may be a point "
+        "file (.xyz, .pts, .txt, .ply / .off without faces) or, with --point-cloud, a mesh file's vertices.")
+    mt.add_argument("mesh_a", metavar="A", help="mesh or point file of shape A (the map's target: indices refer to A)")
+    mt.add_argument("mesh_b", metavar="B", help="mesh or point file of shape B (one output line per vertex of B)")
     mt.add_argument("--landmarks", metavar="FILE",
                     help="landmark pairs, one per line: 'index_on_A index_on_B' (0-based)")
     mt.add_argument("--n-landmarks", type=int, metavar="N", help="use only the first N landmark pairs")
@@ -346,10 +422,20 @@ def build_parser() -> argparse.ArgumentParser:
                     help="reject duplicate faces, non-manifold edges/vertices and zero-area faces (default: warn)")
     mt.add_argument("--engine", choices=["auto", "jax", "numpy"], default="auto",
                     help="compiled JAX programs or NumPy/SciPy (no compilation); auto: NumPy on the CPU")
+    mt.add_argument("--laplacian", choices=["cotan", "intrinsic_delaunay", "robust", "pointcloud"], default=None,
+                    help="the meshes' Laplacian (as for spectrum; default cotan); point clouds always get the "
+                    "point-cloud Laplacian")
+    mt.add_argument("--point-cloud", choices=["A", "B", "AB"], default=None,
+                    help="use the vertices of A, B or both as point clouds (faces ignored)")
+    mt.add_argument("--n-neighbors", type=int, default=30, metavar="K",
+                    help="point clouds: neighbours of each point's local Delaunay fan (default 30)")
     dm = sub.add_parser("demo", help="run the library's main job on built-in shapes")
     dm.add_argument("--quick", action="store_true", help="smaller shapes")
     dm.add_argument("--progress", choices=["auto", "always", "never"], default="auto",
                     help="progress bar of the gradient steps on stderr (default auto: only on a terminal)")
+    from .nn._cli_preprocess import add_parser as add_preprocess_parser
+
+    add_preprocess_parser(sub)
     return parser
 
 
@@ -371,6 +457,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     x64 = jax.config.jax_enable_x64  # commands set the precision; restore it for in-process callers (tests)
     try:
+        if args.command == "preprocess":
+            from .nn._cli_preprocess import run as run_preprocess
+
+            return run_preprocess(args)
         return {"spectrum": _spectrum, "match": _match, "demo": _demo}[args.command](args)
     except Exception as err:  # user-facing: one clear line, no XLA traceback
         from ._errors import MeshError

@@ -40,6 +40,7 @@ __all__ = [
     "laplacian_commutativity",
     "operator_commutativity",
     "orthonormality",
+    "bijectivity",
     "l21_norm",
     "fmap_energy",
     "fit_fmap_closed_form",
@@ -215,6 +216,14 @@ def operator_commutativity(C: Float[Array, "k2 k1"], ops1: Array, ops2: Array) -
 def orthonormality(C: Float[Array, "k2 k1"]) -> Array:
     """``||C^T C - I||_F^2`` (area preservation)."""
     return jnp.sum((C.T @ C - jnp.eye(C.shape[1], dtype=C.dtype)) ** 2)
+
+
+def bijectivity(C12: Float[Array, "k2 k1"], C21: Float[Array, "k1 k2"]) -> Array:
+    """``||C12 C21 - I||_F^2 + ||C21 C12 - I||_F^2``: the maps of both directions invert each other (SURFMNet,
+    Roufosse et al. 2019)."""
+    k2, k1 = C12.shape
+    return (jnp.sum((C12 @ C21 - jnp.eye(k2, dtype=C12.dtype)) ** 2)
+            + jnp.sum((C21 @ C12 - jnp.eye(k1, dtype=C12.dtype)) ** 2))
 
 
 def l21_norm(C: Float[Array, "k2 k1"]) -> Array:

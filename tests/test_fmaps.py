@@ -636,3 +636,19 @@ def test_match_on_a_non_manifold_mesh_drops_the_orientation_term():
     ref = js.match(m1, m2, weights=(1.0, 1e-2, 1e-1, 0.0))
     np.testing.assert_array_equal(res.p2p_21, ref.p2p_21)
     assert res.p2p_21.shape == (m2.n_vertices,)
+
+
+def test_bijectivity_term():
+    """``||C12 C21 - I||^2 + ||C21 C12 - I||^2``: zero for inverse maps, the explicit sum otherwise, rectangular maps
+    too, and its gradient matches central differences."""
+    from jaxspectral._fmaps import bijectivity
+
+    rng = np.random.default_rng(3)
+    C = rng.normal(size=(6, 6))
+    assert float(bijectivity(C, np.linalg.inv(C))) < 1e-20
+    C12, C21 = rng.normal(size=(7, 5)), rng.normal(size=(5, 7))
+    ref = np.sum((C12 @ C21 - np.eye(7)) ** 2) + np.sum((C21 @ C12 - np.eye(5)) ** 2)
+    np.testing.assert_allclose(float(bijectivity(C12, C21)), ref, rtol=1e-12)
+    from jax.test_util import check_grads
+
+    check_grads(bijectivity, (jnp.asarray(C12), jnp.asarray(C21)), order=1, modes=["rev"])

@@ -15,6 +15,7 @@ BUILDERS = {
     "descriptors.ipynb": ("_build", "DESCRIPTORS"),
     "shape_optimisation.ipynb": ("_build_shape_optimisation", "CELLS"),
     "functional_maps.ipynb": ("_build_functional_maps", "CELLS"),
+    "deep_functional_maps.ipynb": ("_build_deep_functional_maps", "CELLS"),
 }
 
 
@@ -31,6 +32,15 @@ assert _zo < _fit, ("refinement must lower the error", _fit, _zo)
 assert history[-1] < history[0], history
 _u, _l = 1000 * learned["uniform weights"].mean(), 1000 * learned["learned weights"].mean()
 assert _l < _u, ("learned weights must beat uniform ones on the held-out vertices", _u, _l)
+""",
+    "deep_functional_maps.ipynb": """
+_tta, _fresh = 1000 * errors["adapted network + ZoomOut"].mean(), 1000 * errors["fresh network + ZoomOut"].mean()
+_match = 1000 * errors["match (no landmarks)"].mean()
+assert _tta < _match, ("test-time adaptation must beat js.match without landmarks", _tta, _match)
+assert _tta < _fresh, ("test-time adaptation must improve on the fresh network", _fresh, _tta)
+assert tta_losses[-1] < 0.5 * tta_losses[0], tta_losses
+assert run.losses[-w:].mean() < run.losses[:w].mean(), run.losses
+assert run.compilations == (1 if QUICK else 4), run.compilations
 """,
     "shape_optimisation.ipynb": """
 _e = res.history.metrics["eig_error"]

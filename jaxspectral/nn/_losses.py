@@ -1,0 +1,238 @@
+"""Losses of deep functional maps: pure functions of the maps, features and spectral bases.
+
+The map terms are :mod:`jaxspectral._fmaps`' energies (``orthonormality``, ``bijectivity``,
+``laplacian_commutativity``, ``descriptor_preservation``, ``operator_commutativity``) applied to both directions;
+the rest couples the map to a soft point map of the features (ULRSSM) or to ground truth.
+
+Conventions: ``C_xy`` (k, k) maps coefficients on x to y (:mod:`jaxspectral.nn._fmap_layer`); a soft point map
+``P_yx`` (n_y, n_x) has rows summing to one and sends functions on x to y (``P_yx @ f_x``). Norms are squared
+Frobenius norms summed over the matrix (geomfum's ``SquaredFrobeniusLoss`` with batch size 1). Zero-mass vertices
+are padding: they receive no probability in soft maps and do not count in projections.
+
+Reference weights (each total is a weighted sum; every weight is a keyword of :func:`unsupervised_loss`):
+
+- :data:`ULRSSM_WEIGHTS`: bijectivity 1, orthonormality 1, coupling 1, Laplacian 0 (Cao et al. 2023, ULRSSM
+  ``options/train/*.yaml`` and ``models/fmnet_model.py``);
+- :data:`SURFMNET_WEIGHTS`: bijectivity 1, orthonormality 1, Laplacian 1e-3 (ULRSSM's ``losses/fmap_loss.py``
+  ``SURFMNetLoss`` class defaults; the original SURFMNet, Roufosse et al. 2019, used 1e3 / 1e3 / 1).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float, Int
+
+from .._fmaps import (
+    bijectivity,
+    descriptor_preservation,
+    laplacian_commutativity,
+    laplacian_mask,
+    operator_commutativity,
+    orthonormality,
+)
+from ._fmap_layer import HasSpectrum, project_features
+
+__all__ = [
+    "ULRSSM_WEIGHTS",
+    "SURFMNET_WEIGHTS",
+    "orthonormality_loss",
+    "bijectivity_loss",
+    "laplacian_commutativity_loss",
+    "descriptor_preservation_loss",
+    "descriptor_commutativity_loss",
+    "soft_correspondence",
+    "coupling_loss",
+    "ground_truth_fmap",
+    "fmap_supervision_loss",
+    "soft_geodesic_loss",
+    "unsupervised_loss",
+]
+
+ULRSSM_WEIGHTS: dict[str, float] = {"bijectivity": 1.0, "orthonormality": 1.0, "coupling": 1.0, "laplacian": 0.0}
+"""ULRSSM (Cao et al. 2023): bijectivity + orthonormality + coupling, weight 1 each; the Laplacian term is off."""
+SURFMNET_WEIGHTS: dict[str, float] = {"bijectivity": 1.0, "orthonormality": 1.0, "coupling": 0.0, "laplacian": 1e-3}
+"""SURFMNet's loss as ULRSSM's ``SURFMNetLoss`` defaults it: bijectivity 1, orthonormality 1, Laplacian 1e-3."""
+
+
+def orthonormality_loss(C_xy: Float[Array, "k k"], C_yx: Float[Array, "k k"] | None = None) -> Array:
+    """``||C_xy^T C_xy - I||^2 (+ ||C_yx^T C_yx - I||^2)``: area preservation (SURFMNet)."""
+    out = orthonormality(C_xy)
+    return out if C_yx is None else out + orthonormality(C_yx)
+
+
+def bijectivity_loss(C_xy: Float[Array, "ky kx"], C_yx: Float[Array, "kx ky"]) -> Array:
+    """``||C_xy C_yx - I||^2 + ||C_yx C_xy - I||^2`` (SURFMNet; :func:`jaxspectral.bijectivity`)."""
+    return bijectivity(C_xy, C_yx)
+
+
+def laplacian_commutativity_loss(
+    C_xy: Float[Array, "k k"],
+    C_yx: Float[Array, "k k"] | None,
+    evals_x: Float[Array, " K"],
+    evals_y: Float[Array, " K"],
+    mask: Literal["standard", "resolvent"] = "standard",
+) -> Array:
+    """``||C_xy Lambda_x - Lambda_y C_xy||^2`` (+ the reverse for ``C_yx``) on the first ``k`` eigenvalues
+    (SURFMNet; ``mask="resolvent"`` weighs it as :func:`jaxspectral.laplacian_mask` does)."""
+    k = C_xy.shape[1]
+    ex, ey = evals_x[:k], evals_y[: C_xy.shape[0]]
+    out = laplacian_commutativity(C_xy, laplacian_mask(ex, ey, mask))
+    return out if C_yx is None else out + laplacian_commutativity(C_yx, laplacian_mask(ey, ex, mask))
+
+
+def descriptor_preservation_loss(
+    C_xy: Float[Array, "k k"],
+    C_yx: Float[Array, "k k"] | None,
+    descr_x: Float[Array, "nx p"],
+    descr_y: Float[Array, "ny p"],
+    basis_x: HasSpectrum,
+    basis_y: HasSpectrum,
+) -> Array:
+    """``||C_xy A - B||^2`` (+ ``||C_yx B - A||^2``) with ``A = Phi_x^T M_x descr_x``, ``B = Phi_y^T M_y descr_y``."""
+    k = C_xy.shape[1]
+    A, B = project_features(descr_x, basis_x, k), project_features(descr_y, basis_y, k)
+    out = descriptor_preservation(C_xy, A, B)
+    return out if C_yx is None else out + descriptor_preservation(C_yx, B, A)
+
+
+def _multiplication_operators(descr: Array, basis: HasSpectrum, k: int) -> Array:
+    """``Phi^T M diag(d_q) Phi`` (p, k, k) for each column of ``descr`` (:func:`jaxspectral.descriptor_operators`
+    with a diagonal mass)."""
+    phi = basis.evecs[:, :k]
+    return jnp.einsum("nk,np,nl->pkl", basis.mass[:, None] * phi, descr, phi)
+
+
+def descriptor_commutativity_loss(
+    C_xy: Float[Array, "k k"],
+    C_yx: Float[Array, "k k"] | None,
+    descr_x: Float[Array, "nx p"],
+    descr_y: Float[Array, "ny p"],
+    basis_x: HasSpectrum,
+    basis_y: HasSpectrum,
+) -> Array:
+    """``(1 / p) sum_q ||C_xy X_q - Y_q C_xy||^2`` (+ the reverse) with the multiplication operators
+    ``X_q = Phi_x^T M_x diag(descr_x[:, q]) Phi_x`` (Nogneng & Ovsjanikov 2017); the mean over descriptors as in
+    geomfum's ``DescriptorCommutativityLoss``."""
+    k = C_xy.shape[1]
+    X, Y = _multiplication_operators(descr_x, basis_x, k), _multiplication_operators(descr_y, basis_y, k)
+    out = operator_commutativity(C_xy, X, Y)
+    if C_yx is not None:
+        out = out + operator_commutativity(C_yx, Y, X)
+    return out / descr_x.shape[1]
+
+
+def _l2_normalize(feat: Array) -> Array:
+    """Rows scaled to unit norm; zero rows (padding) stay zero with finite gradients (double ``where``)."""
+    sq = jnp.sum(feat**2, axis=1, keepdims=True)
+    pos = sq > 0
+    return jnp.where(pos, feat / jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def soft_correspondence(
+    feat_x: Float[Array, "nx p"],
+    feat_y: Float[Array, "ny p"],
+    mass_x: Float[Array, " nx"] | None = None,
+    temperature: float = 0.07,
+) -> Float[Array, "ny nx"]:
+    """Soft point map ``P_yx = softmax_x(<f_y, f_x> / temperature)`` of L2-normalised features (ULRSSM,
+    temperature 0.07), dense (n_y, n_x); rows sum to one. Vertices of x with zero ``mass_x`` (padding) get zero
+    probability."""
+    logits = _l2_normalize(feat_y) @ _l2_normalize(feat_x).T / temperature
+    if mass_x is None:
+        return jax.nn.softmax(logits, axis=1)
+    return jax.nn.softmax(logits, axis=1, where=(mass_x > 0)[None, :])
+
+
+def coupling_loss(
+    C_xy: Float[Array, "k k"],
+    C_yx: Float[Array, "k k"] | None,
+    feat_x: Float[Array, "nx p"],
+    feat_y: Float[Array, "ny p"],
+    basis_x: HasSpectrum,
+    basis_y: HasSpectrum,
+    temperature: float = 0.07,
+) -> Array:
+    """ULRSSM's coupling of the functional map and the features' soft point map:
+    ``||C_xy - Phi_y^T M_y P_yx Phi_x||^2 + ||C_yx - Phi_x^T M_x P_xy Phi_y||^2`` with ``P`` from
+    :func:`soft_correspondence` (Cao et al. 2023, ``models/fmnet_model.py``; geomfum's
+    ``FmapDescriptorsSupervisionLoss``)."""
+    k = C_xy.shape[1]
+    P_yx = soft_correspondence(feat_x, feat_y, basis_x.mass, temperature)
+    out = jnp.sum((C_xy - project_features(P_yx @ basis_x.evecs[:, :k], basis_y, C_xy.shape[0])) ** 2)
+    if C_yx is None:
+        return out
+    P_xy = soft_correspondence(feat_y, feat_x, basis_y.mass, temperature)
+    return out + jnp.sum((C_yx - project_features(P_xy @ basis_y.evecs[:, : C_yx.shape[1]], basis_x, k)) ** 2)
+
+
+def ground_truth_fmap(
+    p2p_yx: Int[Array, " ny"], basis_x: HasSpectrum, basis_y: HasSpectrum, k: int
+) -> Float[Array, "k k"]:
+    """The functional map ``C_xy = Phi_y^T M_y Phi_x[p2p_yx]`` (k, k) of a point map (``p2p_yx[j]``: the vertex of
+    x matching vertex j of y), as :func:`jaxspectral.p2p_to_fmap` with a diagonal mass."""
+    return project_features(basis_x.evecs[p2p_yx, :k], basis_y, k)
+
+
+def fmap_supervision_loss(C: Float[Array, "k k"], C_gt: Float[Array, "k k"]) -> Array:
+    """``||C - C_gt||^2``: supervised training to a ground-truth map (DiffusionNet's functional-correspondence
+    experiment; geomfum's ``Fmap_Supervision``)."""
+    return jnp.sum((C - C_gt) ** 2)
+
+
+def soft_geodesic_loss(
+    P_yx: Float[Array, "ny nx"], dist_x: Float[Array, "nx nx"], gt_yx: Int[Array, " ny"], mass_y: Array | None = None
+) -> Array:
+    """Soft geodesic error ``mean_y sum_x P_yx[y, x] dist_x[gt_yx[y], x]`` of a soft point map: the expected
+    geodesic distance on x between the predicted and the true match of each vertex of y, differentiable in
+    ``P_yx`` (a hard map gives :func:`jaxspectral.geodesic_error` before its area normalisation). ``dist_x``:
+    geodesic distances on x (e.g. :func:`jaxspectral.geodesic_distances`); with ``mass_y`` the mean is over
+    vertices of positive mass only (padding left out)."""
+    per_vertex = jnp.sum(P_yx * dist_x[gt_yx], axis=1)
+    if mass_y is None:
+        return jnp.mean(per_vertex)
+    valid = (mass_y > 0).astype(per_vertex.dtype)
+    return jnp.sum(per_vertex * valid) / jnp.sum(valid)
+
+
+def unsupervised_loss(
+    C_xy: Float[Array, "k k"],
+    C_yx: Float[Array, "k k"],
+    feat_x: Float[Array, "nx p"],
+    feat_y: Float[Array, "ny p"],
+    basis_x: HasSpectrum,
+    basis_y: HasSpectrum,
+    *,
+    bijectivity: float = ULRSSM_WEIGHTS["bijectivity"],
+    orthonormality: float = ULRSSM_WEIGHTS["orthonormality"],
+    coupling: float = ULRSSM_WEIGHTS["coupling"],
+    laplacian: float = ULRSSM_WEIGHTS["laplacian"],
+    temperature: float = 0.07,
+) -> tuple[Array, dict[str, Array]]:
+    """Weighted sum of the unsupervised terms; defaults are ULRSSM's (:data:`ULRSSM_WEIGHTS`), SURFMNet's are
+    :data:`SURFMNET_WEIGHTS`. A weight given as the Python number 0 drops its term.
+
+    Returns
+    -------
+    total : scalar; terms : dict of the unweighted terms present (``"bijectivity"``, ``"orthonormality"``,
+    ``"coupling"``, ``"laplacian"``).
+    """
+    terms = {}
+    if not _is_zero(bijectivity):
+        terms["bijectivity"] = (bijectivity, bijectivity_loss(C_xy, C_yx))
+    if not _is_zero(orthonormality):
+        terms["orthonormality"] = (orthonormality, orthonormality_loss(C_xy, C_yx))
+    if not _is_zero(coupling):
+        terms["coupling"] = (coupling, coupling_loss(C_xy, C_yx, feat_x, feat_y, basis_x, basis_y, temperature))
+    if not _is_zero(laplacian):
+        terms["laplacian"] = (laplacian, laplacian_commutativity_loss(C_xy, C_yx, basis_x.evals, basis_y.evals))
+    if not terms:
+        raise ValueError("every loss weight is 0: nothing to minimise")
+    total = sum(w * val for w, val in terms.values())
+    return total, {name: val for name, (_, val) in terms.items()}
+
+
+def _is_zero(w) -> bool:
+    return isinstance(w, int | float) and w == 0
