@@ -185,10 +185,6 @@ def test_plain_folder_and_empty_dataset(tmp_path):
 
 
 def _cloud_folder(root, mesh_file):
-    import jaxspectral._io
-
-    if not hasattr(jaxspectral._io, "load_point_cloud"):
-        pytest.skip("the IO layer has no point-file reader (load_point_cloud)")
     root.mkdir()
     rng = np.random.default_rng(1)
     for i in range(2):

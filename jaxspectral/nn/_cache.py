@@ -72,7 +72,7 @@ __all__ = [
     "worker_pool",
 ]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: operators carry the vertex gradients' gather layout (older entries load, slower path)
 """Version of the cache entry format; part of every key, so a new format never reads an old entry."""
 
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS_NUM_THREADS",

@@ -112,16 +112,17 @@ def bucket_size(n: int, buckets: Sequence[int] = DEFAULT_BUCKETS) -> int:
                      f"buckets=(..., {n}) or larger, or remesh the shape")
 
 
-def pad_sample(sample: Sample, n: int, nnz: int | None = None) -> Sample:
+def pad_sample(sample: Sample, n: int, nnz: int | None = None, overflow: int | None = None) -> Sample:
     """``sample`` padded to ``n`` vertices (zero input rows; :func:`~jaxspectral.nn.pad_operators` for the operators,
-    ``nnz`` gradient entries). The network and the losses give the same values on the real vertices."""
+    ``nnz`` gradient entries, ``overflow`` rows of the gradients' gather layout). The network and the losses give the
+    same values on the real vertices."""
     x, ops = sample
     if x.shape[0] != ops.n_vertices:
         raise ValueError(f"sample inputs have {x.shape[0]} rows but its operators {ops.n_vertices} vertices")
     if n < ops.n_vertices:
         raise ValueError(f"cannot pad a shape of {ops.n_vertices} vertices to the bucket n = {n}: the bucket is too "
                          "small (choose larger buckets)")
-    return Sample(jnp.pad(x, ((0, n - x.shape[0]), (0, 0))), pad_operators(ops, n, nnz))
+    return Sample(jnp.pad(x, ((0, n - x.shape[0]), (0, 0))), pad_operators(ops, n, nnz, overflow))
 
 
 def _check_pair(x: Sample, y: Sample, where: str = "") -> None:
@@ -232,9 +233,12 @@ def _pad_pairs(pairs: Sequence[tuple[Sample, Sample]], buckets: Sequence[int] | 
     shapes = [s for pair in pairs for s in pair]
     sizes = [bucket_size(s.ops.n_vertices, buckets) for s in shapes]
     nnz: dict[int, int] = {}
+    ovf: dict[int, int] = {}  # overflow rows of the gather layout: the largest its shapes need, per bucket
     for s, b in zip(shapes, sizes, strict=True):
         nnz[b] = max(nnz.get(b, 0), s.ops.nnz)
-    padded = [pad_sample(s, b, nnz[b]) for s, b in zip(shapes, sizes, strict=True)]
+        if s.ops.ell_owner is not None:
+            ovf[b] = max(ovf.get(b, 0), s.ops.ell_owner.shape[0], s.ops.ellt_owner.shape[0])
+    padded = [pad_sample(s, b, nnz[b], ovf.get(b)) for s, b in zip(shapes, sizes, strict=True)]
     return [(padded[2 * i], padded[2 * i + 1]) for i in range(len(pairs))]
 
 
