@@ -16,6 +16,11 @@ float64 by default (``--float32`` for the LOBPCG methods only). Per (mesh, k) ce
   inside the timing, random block of ``k + max(4, k // 10)`` columns, absolute residual tolerance equal to our
   relative ``1e-9`` at the first non-zero eigenvalue (``1e-9 lambda_1 sqrt(median mass)``), ``maxiter=30``;
   failures (exceptions, non-convergence warnings) are recorded;
+* ``scipy_cholmod``: the same with a CHOLMOD factor of ``C - sigma M`` (cholespy, factorised inside the timing) as
+  ``OPinv``, what an expert does;
+* ``ours_block`` / ``ours_arpack``: ``method="block"`` / ``"arpack"`` (the two host shift-invert solvers that
+  ``"shift_invert"`` chooses between at ``BLOCK_MIN_K``); ``ours_si_warm``: the block solver with ``x0`` as below;
+* ``--vjp``: the backward pass instead (see :func:`bench_vjp`);
 * ``ours_auto``, ``ours_si``, ``ours_lobpcg``: ``jaxspectral.eigsh(C, M, k, method=..., return_info=True)``
   called eagerly, as a user would (LOBPCG builds its default preconditioner, a host factorisation, inside the
   call);
@@ -68,11 +73,13 @@ import trimesh  # noqa: E402
 from _timing import Suite, ms, write_results  # noqa: E402
 
 import jaxspectral as js  # noqa: E402
+from jaxspectral._factor import cholmod_available, factorize_spd  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SIGMA = -0.01
 SCIPY_LOBPCG_MAXITER = 30
-METHODS = ["scipy_si", "scipy_lobpcg", "ours_auto", "ours_si", "ours_lobpcg", "ours_lobpcg_warm"]
+METHODS = ["scipy_si", "scipy_cholmod", "scipy_lobpcg", "ours_auto", "ours_si", "ours_si_warm", "ours_arpack",
+           "ours_lobpcg", "ours_lobpcg_warm"]
 AMG_METHODS = ["ours_lobpcg_amg", "ours_lobpcg_amg_warm"]
 # order in which cells run (the issue's targets first), so that a tight budget drops the least important cells
 PRIORITY_K = [100, 200, 50]
@@ -130,6 +137,14 @@ def make_calls(C, M, k: int, x0, dtype, amg: bool, throw: bool = True):
     rng = np.random.default_rng(0)
     X0 = rng.standard_normal((n, k + guard(k)))
 
+    def scipy_cholmod():
+        # what an expert does: ARPACK with a CHOLMOD factor of C - sigma M as OPinv (cholespy, inside the timing)
+        A = (Cs - SIGMA * Ms).tocsr()
+        f = factorize_spd(A, method="cholmod" if cholmod_available() else "auto")
+        w, U = sla.eigsh(Cs, k, M=Ms, sigma=SIGMA, OPinv=f.as_linear_operator())
+        o = np.argsort(w)
+        return w[o], U[:, o], {"factor": f.kind}
+
     def scipy_lobpcg(ref_lam1):
         A = (Cs + shift * Ms).tocsc()
         lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True})
@@ -161,9 +176,13 @@ def make_calls(C, M, k: int, x0, dtype, amg: bool, throw: bool = True):
 
     calls = {
         "scipy_si": scipy_si,
+        "scipy_cholmod": scipy_cholmod,
         "scipy_lobpcg": scipy_lobpcg,
         "ours_auto": ours("auto"),
         "ours_si": ours("shift_invert"),
+        "ours_si_warm": ours("block", x0=x0x),
+        "ours_block": ours("block"),
+        "ours_arpack": ours("arpack"),
         "ours_lobpcg": ours("lobpcg"),
         "ours_lobpcg_warm": ours("lobpcg", x0=x0x),
         "ours_dense": ours("dense"),
@@ -403,6 +422,12 @@ def bench_cell(size: str, label: str, mesh, C, M, k: int, methods: list[str], bu
     out["ratios_vs_scipy_si"] = {name: t["median_s"] / ref_med for name, t in timings.items() if name != "scipy_si"}
     out["ratios_vs_scipy_si_min"] = {name: t["min_s"] / timings["scipy_si"]["min_s"] for name, t in timings.items()
                                      if name != "scipy_si"}
+    if "scipy_cholmod" in timings:
+        ref2 = timings["scipy_cholmod"]
+        out["ratios_vs_scipy_cholmod"] = {name: t["median_s"] / ref2["median_s"] for name, t in timings.items()
+                                          if name != "scipy_cholmod"}
+        out["ratios_vs_scipy_cholmod_min"] = {name: t["min_s"] / ref2["min_s"] for name, t in timings.items()
+                                              if name != "scipy_cholmod"}
     if "ours_lobpcg" in timings and "ours_lobpcg_warm" in timings:
         out["warm_speedup_over_cold"] = timings["ours_lobpcg"]["median_s"] / timings["ours_lobpcg_warm"]["median_s"]
     out["lam1"] = lam1
@@ -418,7 +443,8 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
-SHORT = {"scipy_si": "SciPy SI", "scipy_lobpcg": "SciPy LOBPCG", "ours_auto": "auto", "ours_si": "ours SI",
+SHORT = {"scipy_si": "SciPy SI", "scipy_cholmod": "SciPy+CHOLMOD", "scipy_lobpcg": "SciPy LOBPCG", "ours_auto": "auto",
+         "ours_si": "ours SI", "ours_si_warm": "block warm", "ours_block": "block", "ours_arpack": "ours ARPACK",
          "ours_lobpcg": "LOBPCG cold", "ours_lobpcg_warm": "LOBPCG warm", "ours_lobpcg_amg": "LOBPCG AMG",
          "ours_lobpcg_amg_warm": "LOBPCG AMG warm", "ours_dense": "dense"}
 
@@ -441,6 +467,9 @@ def tables(cells: list[dict], methods: list[str]) -> str:
                                for m in rmeth]
                  + [f"{c['warm_speedup_over_cold']:.1f}" if "warm_speedup_over_cold" in c else "-"] for c in cells])
     ours = [m for m in methods if m.startswith("ours")]
+    t2b = _table(head[:3] + [SHORT[m] for m in methods if m != "scipy_cholmod"],
+                 [key(c)[:3] + [f"{c['ratios_vs_scipy_cholmod'][m]:.2f}" if m in c.get("ratios_vs_scipy_cholmod", {})
+                                else "-" for m in methods if m != "scipy_cholmod"] for c in cells])
     t3 = _table(head[:3] + [f"1st {SHORT[m]}" for m in ours],
                 [key(c)[:3] + [cell_t(c, m, "first_s") for m in ours] for c in cells])
     rows = []
@@ -451,6 +480,7 @@ def tables(cells: list[dict], methods: list[str]) -> str:
     t4 = _table(head[:3] + ["method", "eval err", "M-orth err", "max residual", "iters"], rows)
     return (f"Wall time (ms; median of the steady state; *: one call only, compile included):\n\n{t1}\n\n"
             f"Ratio to SciPy shift-invert (same cell, medians):\n\n{t2}\n\n"
+            f"Ratio to SciPy + CHOLMOD OPinv (same cell, medians):\n\n{t2b}\n\n"
             f"First calls of ours (ms; compile + run):\n\n{t3}\n\nAccuracy (vs SciPy shift-invert):\n\n{t4}")
 
 
@@ -459,6 +489,63 @@ def mem_table(mem: list[dict]) -> str:
              f"{r.get('wall_s', float('nan')):.2f}", f"{r.get('sampled_peak_minus_before_mib', float('nan')):.0f}",
              f"{r.get('ru_maxrss_mib', float('nan')):.0f}", (r.get("error") or "")[:60]] for r in mem]
     return _table(["mesh", "n", "k", "method", "1 call (s)", "peak - before (MiB)", "ru_maxrss (MiB)", "error"], rows)
+
+
+# -- the backward pass of an eigenvector loss -----------------------------------------------------------------------
+
+VJP_METHODS = ["block", "arpack"]
+
+
+def bench_vjp(sizes: list[str], k: int, methods: list[str], rounds: int, fd: bool) -> list[dict]:
+    """``loss(P) = sum(hks(lam, phi, [0.01, 0.1])**2)`` through ``eigsh(..., k, method)`` (exact VJP): the jitted
+    forward and the jitted ``value_and_grad``, interleaved per mesh; the gradient of each method against the first
+    one's, and a central-difference check of the first method along a random direction."""
+    out = []
+    times = jnp.asarray([0.01, 0.1])
+    for size in sizes:
+        label, V, F = load_size(size)
+        mesh = js.Mesh(V, F)
+        P = jnp.asarray(mesh.vertices)
+
+        def loss(P, method, mesh=mesh):
+            C, M = js.laplacian(mesh.replace(vertices=P), mass="lumped")
+            w, U = js.eigsh(C, M, k, method)
+            return jnp.sum(js.hks(w, U, times) ** 2)
+
+        suite = Suite(repeat=1, min_time=0.0, rounds=rounds)
+        grads = {}
+        for m in methods:
+            fwd = jax.jit(lambda P, m=m: loss(P, m))
+            vg = jax.jit(jax.value_and_grad(lambda P, m=m: loss(P, m)))
+            suite.add_jax(f"{m}_fwd", fwd, P)
+            suite.add_jax(f"{m}_value_and_grad", vg, P)
+            grads[m] = np.asarray(vg(P)[1])
+            print(f"    {label}: {m} first calls done", flush=True)
+        t = suite.run()
+        cell = {"mesh": label, "size": size, "n_vertices": int(P.shape[0]), "k": k, "timings": t,
+                "ratio_vg_over_fwd": {m: t[f"{m}_value_and_grad"]["median_s"] / t[f"{m}_fwd"]["median_s"]
+                                      for m in methods},
+                "ratio_vg_over_fwd_min": {m: t[f"{m}_value_and_grad"]["min_s"] / t[f"{m}_fwd"]["min_s"]
+                                          for m in methods}}
+        g0 = grads[methods[0]]
+        cell["grad_rel_diff_vs_" + methods[0]] = {m: float(np.linalg.norm(grads[m] - g0) / np.linalg.norm(g0))
+                                                  for m in methods[1:]}
+        if fd:
+            d = np.random.default_rng(0).standard_normal(P.shape)
+            d /= np.linalg.norm(d)
+            h = 1e-5 * float(np.linalg.norm(np.ptp(V, axis=0)))
+            f = jax.jit(lambda P: loss(P, methods[0]))
+            fd_val = (float(f(P + h * d)) - float(f(P - h * d))) / (2 * h)
+            an = float(np.sum(g0 * d))
+            cell["fd_check"] = {"step": h, "directional_fd": fd_val, "directional_vjp": an,
+                                "rel_err": abs(fd_val - an) / max(abs(fd_val), 1e-300)}
+        print(f"  {label} k={k}: " + ", ".join(
+            f"{m}: fwd {ms(t[m + '_fwd']['median_s'])} ms, value+grad {ms(t[m + '_value_and_grad']['median_s'])} ms "
+            f"({cell['ratio_vg_over_fwd'][m]:.2f}x)" for m in methods)
+            + f"; grad diff {cell['grad_rel_diff_vs_' + methods[0]]}" + (f"; FD {cell['fd_check']}" if fd else ""),
+            flush=True)
+        out.append(cell)
+    return out
 
 
 # -- main ------------------------------------------------------------------------------------------------------------
@@ -488,11 +575,25 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--dense-max-n", type=int, default=7500)
     ap.add_argument("--name", default=None, help="results file name (default eigsh / eigsh_quick)")
     ap.add_argument("--results-dir", default=None)
+    ap.add_argument("--vjp", action="store_true",
+                    help="only the backward-pass benchmark: an HKS eigenvector loss, value+grad against forward")
+    ap.add_argument("--vjp-k", type=int, default=50)
+    ap.add_argument("--vjp-methods", nargs="+", default=VJP_METHODS)
+    ap.add_argument("--no-fd", action="store_true", help="--vjp without the central-difference check")
     ap.add_argument("--mem-child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.mem_child:
         print("MEMJSON " + json.dumps(mem_child(json.loads(args.mem_child))), flush=True)
         return {}
+    if args.vjp:
+        t0 = time.perf_counter()
+        sizes = args.sizes or (["ico4"] if args.quick else ["cat", "sub1", "sub2"])
+        cells = bench_vjp(sizes, args.vjp_k, args.vjp_methods, args.rounds, not args.no_fd)
+        payload = {"command": "python benchmarks/bench_eigsh.py " + " ".join(sys.argv[1:] if argv is None else argv),
+                   "vjp_cells": cells, "total_wall_s": time.perf_counter() - t0}
+        path = write_results(args.name or "eigsh_vjp", payload, args.results_dir)
+        print(f"wrote {path}")
+        return payload
     if args.quick:
         sizes, ks = args.sizes or ["ico3"], args.ks or [8]
         args.rounds, args.min_time = 1, 0.2
@@ -563,7 +664,9 @@ def main(argv: list[str] | None = None) -> dict:
     targets = {}
     for c in cells:
         r = c["ratios_vs_scipy_si"]
+        r2 = c.get("ratios_vs_scipy_cholmod", {})
         targets[f"{c['size']} k={c['k']}"] = {
+            "auto_vs_cholmod": r2.get("ours_auto"),
             "auto_le_1.1": r.get("ours_auto", float("inf")) <= 1.1 if "ours_auto" in r else None,
             "lobpcg_cold_le_3": r.get("ours_lobpcg", float("inf")) <= 3.0 if "ours_lobpcg" in r else None,
             "lobpcg_warm_le_0.5": r.get("ours_lobpcg_warm", float("inf")) <= 0.5 if "ours_lobpcg_warm" in r else None,

@@ -20,7 +20,9 @@ Entries, each a full value + gradient at the same vertex positions:
   eigenvalue derivative ``d lambda_i = phi_i^T (dC - lambda_i dM) phi_i`` as cotangents on the patterns of ``C``
   and ``M`` in NumPy, pushed to the vertices by a jitted ``jax.vjp`` of ``laplacian``;
 * ``ours_si`` / ``ours_si_trunc``: ``jax.jit(jax.value_and_grad)`` through ``spectrum(..., method="shift_invert")``
-  (``vjp="exact"`` / ``"truncated"``);
+  (``vjp="exact"`` / ``"truncated"``; ARPACK below ``BLOCK_MIN_K`` pairs, the block solver above); ``ours_block`` /
+  ``ours_arpack``: the same through ``method="block"`` / ``"arpack"``; ``ours_si_warm``: the block solver started
+  from the previous step's eigenvectors (``x0``);
 * ``ours_lobpcg`` (cold): ``spectrum(..., method="lobpcg", preconditioner=P)`` with ``P =
   FactorizedPreconditioner.build(C, M)`` of the current mesh (built inside the timing) and the default random
   start, ``value_and_grad`` jitted with ``P`` as an argument;
@@ -177,7 +179,9 @@ def bench_size(label, V, F, Vt, target_file, k, steps, dense_max_n, args) -> dic
     # -- ours --------------------------------------------------------------------------------------------------------
     def make_ours(method, vjp, warm=False, block=False):
         def loss(v, P, x0):
-            kw = {} if method != "lobpcg" else {"preconditioner": P, "x0": x0}
+            kw = {"preconditioner": P, "x0": x0} if method == "lobpcg" else {}
+            if method == "block":
+                kw = {"x0": x0}
             e, phi = js.spectrum(mesh.replace(vertices=v), kk, method=method, vjp=vjp, **kw)
             return loss_of(e), phi
 
@@ -206,6 +210,9 @@ def bench_size(label, V, F, Vt, target_file, k, steps, dense_max_n, args) -> dic
         "reference": lambda i: reference(pts[i]),
         "ours_si": make_ours("shift_invert", "exact"),
         "ours_si_trunc": make_ours("shift_invert", "truncated"),
+        "ours_block": make_ours("block", "exact"),
+        "ours_si_warm": make_ours("block", "exact", warm=True),
+        "ours_arpack": make_ours("arpack", "exact"),
         "ours_lobpcg": make_ours("lobpcg", "exact"),
         "ours_lobpcg_warm": make_ours("lobpcg", "exact", warm=True),
         "ours_lobpcg_warm_trunc": make_ours("lobpcg", "truncated", warm=True),
@@ -293,6 +300,7 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
 
 
 SHORT = {"dense_autodiff": "dense autodiff", "reference": "SciPy+analytic", "ours_si": "ours SI",
+         "ours_arpack": "ours ARPACK", "ours_si_warm": "block warm", "ours_block": "ours block",
          "ours_si_trunc": "ours SI trunc", "ours_lobpcg": "LOBPCG cold", "ours_lobpcg_warm": "LOBPCG warm",
          "ours_lobpcg_warm_trunc": "LOBPCG warm trunc", "ours_lobpcg_warm_block": "LOBPCG warm block"}
 
@@ -329,6 +337,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--min-time", type=float, default=6.0)
     ap.add_argument("--results-dir", default=None)
+    ap.add_argument("--name", default=None, help="results file name (default isospectral / isospectral_quick)")
     args = ap.parse_args(argv)
     if args.quick:
         levels, args.k, args.steps, args.rounds, args.min_time = [0], 6, 2, 1, 0.2
@@ -365,7 +374,8 @@ def main(argv: list[str] | None = None) -> dict:
         "dense_autodiff_16k_from_issue": ISSUE_DENSE_16K,
         "total_wall_s": time.perf_counter() - t0,
     }
-    path = write_results("isospectral_quick" if args.quick else "isospectral", payload, args.results_dir)
+    name = args.name or ("isospectral_quick" if args.quick else "isospectral")
+    path = write_results(name, payload, args.results_dir)
     print(f"wrote {path} ({payload['total_wall_s']:.0f} s)")
     return payload
 

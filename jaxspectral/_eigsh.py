@@ -1,5 +1,5 @@
-"""Smallest eigenpairs of ``C phi = lambda M phi``: dense, SciPy shift-invert (host callback) and LOBPCG, all
-differentiable through one custom VJP (:mod:`jaxspectral._eigvjp`)."""
+"""Smallest eigenpairs of ``C phi = lambda M phi``: dense, host shift-invert (block Lanczos, or ARPACK through SciPy;
+host callbacks) and LOBPCG, all differentiable through one custom VJP (:mod:`jaxspectral._eigvjp`)."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 from jaxtyping import Array, Bool, Float, Int
 
+from ._block_eigsh import block_params, block_shift_invert
 from ._eigvjp import GradientWarning, attach_vjp, cut_cluster
 from ._factor import factorize_spd
 from ._lobpcg import as_pytree_callable, block_size, lobpcg
@@ -30,12 +31,20 @@ __all__ = [
     "complete_cluster_k",
     "default_preconditioner",
     "eigsh",
+    "host_shift_invert",
     "relative_residuals",
     "default_shift",
     "DENSE_MAX_N",
+    "BLOCK_MIN_K",
 ]
 
-Method = Literal["auto", "dense", "shift_invert", "lobpcg"]
+Method = Literal["auto", "dense", "shift_invert", "block", "arpack", "lobpcg"]
+METHODS = ("auto", "dense", "shift_invert", "block", "arpack", "lobpcg")
+BLOCK_MIN_K = 80
+"""``method="shift_invert"`` (and so ``"auto"`` on the CPU) runs the block solver from this many pairs on, ARPACK
+below. Same run, shared machine, one BLAS thread: block / ARPACK 0.67 (cat, k = 100), 0.82 (cat, k = 200), 0.76
+(115k vertices, k = 100) but 1.12 (cat, k = 50), 0.96 (115k, k = 50); and the isospectral value + gradient at
+k = 31 pairs took 1.3x / 1.4x ARPACK's on 1k / 4k vertices."""
 DENSE_MAX_N = 1500
 """``method="auto"`` uses the dense solver (full ``eigh``) up to this many vertices, shift-invert or LOBPCG above."""
 
@@ -46,20 +55,25 @@ class EigshInfo(NamedTuple):
     Attributes
     ----------
     iterations : int array
-        LOBPCG iterations; 0 for dense and shift-invert (ARPACK's count of operator applications is not exposed).
+        LOBPCG iterations; Rayleigh-Ritz cycles (restarts + 1) of the block shift-invert solver; 0 for dense and
+        ARPACK (its count of operator applications is not exposed).
     residuals : (k,) float
         Relative residuals ``||C phi - lambda M phi||_2 / ((|lambda| + shift) ||M phi||_2)``, see
         :func:`relative_residuals`.
     converged : (k,) bool
-        ``residuals <= tol`` for LOBPCG; finite residuals for dense and shift-invert (run to machine precision).
+        ``residuals <= tol`` for LOBPCG; finite residuals for dense and ARPACK (run to machine precision); for the
+        block shift-invert solver finite residuals and its own test passed (a residual estimate of ``tol / 10``,
+        free of the round-off floor of forming ``C phi``).
     block : (n, b) float
         LOBPCG: all ``b = k + guard`` final Ritz vectors (M-orthonormal, guard columns included), the best warm
         start ``x0`` for a nearby problem (cat, k = 100, after a 1e-4-diagonal perturbation: 14 iterations from
-        the block against 16 from the k eigenvectors padded with random columns and 20 cold). Dense and
-        shift-invert: the eigenvectors (n, k). No derivative flows through it.
+        the block against 16 from the k eigenvectors padded with random columns and 20 cold). Block shift-invert:
+        the ``k`` eigenvectors then its guard Ritz vectors (``k + 1 + max(8, (k + 1) // 5)`` columns; the exact
+        VJP deflates the guard ones), a warm start ``x0`` for the next solve. Dense and ARPACK: the eigenvectors
+        (n, k). No derivative flows through it.
     next_eigenvalue : float array
-        ``lambda_{k+1}``: exact for dense and shift-invert (ARPACK computes one pair more), the Rayleigh quotient
-        of the first guard column (an upper bound) for LOBPCG; NaN when ``k = n - 1``.
+        ``lambda_{k+1}``: exact for dense and the shift-invert methods (one pair more is computed), the Rayleigh
+        quotient of the first guard column (an upper bound) for LOBPCG; NaN when ``k = n - 1``.
     split_cluster : bool array
         ``lambda_{k+1}`` lies in the cluster of some kept eigenvalue (within ``gap * max|lambda|``, the VJP's
         cluster rule): ``k`` cuts a repeated eigenvalue, the forward result is fine but gradients through the
@@ -165,7 +179,7 @@ def _scipy_eigsh(cp, mp, k, sigma, cd, co, md, mo):
     extra = 1 if k + 1 < cp.n else 0
     w, U = arpack_shift_invert(Cs, Ms, k + extra, sigma)
     nxt = np.asarray(w[k] if extra else np.nan, cd.dtype)
-    return w[:k].astype(cd.dtype), U[:, :k].astype(cd.dtype), nxt
+    return w[:k].astype(cd.dtype), U.astype(cd.dtype), nxt  # U: (n, k + extra), the next vector last
 
 
 def arpack_shift_invert(
@@ -173,7 +187,7 @@ def arpack_shift_invert(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` eigenpairs of ``C phi = lambda M phi`` nearest ``sigma < 0`` (the smallest), ascending, by ARPACK
     in shift-invert mode with a sparse Cholesky factor of ``C - sigma M``; float64 NumPy arrays (k,), (n, k).
-    The host solve behind ``eigsh(method="shift_invert")`` (which asks for ``k + 1`` to learn ``lambda_{k+1}``),
+    The host solve behind ``eigsh(method="arpack")`` (which asks for ``k + 1`` to learn ``lambda_{k+1}``),
     deterministic (fixed start vector), to ARPACK's relative tolerance ``ARPACK_TOL``."""
     n = C.shape[0]
     v0 = np.ones(n) + np.linspace(0.0, 1.0, n)  # deterministic start vector
@@ -186,12 +200,69 @@ def arpack_shift_invert(
     return w[order], U[:, order]
 
 
+def host_shift_invert(
+    C: scipy.sparse.spmatrix, M: scipy.sparse.spmatrix, k: int, sigma: float, tol: float = 1e-10
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` smallest eigenpairs of ``C phi = lambda M phi`` by the block shift-invert solver
+    (:func:`jaxspectral._block_eigsh.block_shift_invert`, ``sigma < 0``), ascending, M-orthonormal, float64 NumPy
+    arrays (k,), (n, k): the host solve behind ``eigsh(method="block")``, with the contract of
+    :func:`arpack_shift_invert` (deterministic, signs not fixed), for NumPy pipelines."""
+    if not float(sigma) < 0:
+        raise ValueError(f"sigma must be negative (got {sigma})")
+    C, M = scipy.sparse.csr_matrix(C, dtype=np.float64), scipy.sparse.csr_matrix(M, dtype=np.float64)
+    area = float(M.sum())
+    res_shift = 0.01 * 4.0 * np.pi / area if area > 0 else 1.0
+    r = block_shift_invert(C, M, k, float(sigma), res_shift=res_shift, tol=tol)
+    return r.evals[:k], r.evecs[:, :k]
+
+
 def _shift_invert(C: SymmetricSparse, M: SymmetricSparse, k: int, sigma: float) -> tuple[Array, Array, Array]:
+    """ARPACK through a callback: ``(evals (k,), U (n, k + 1) with lambda_{k+1}'s vector last (n, k) when k + 1 =
+    n), lambda_{k+1})``."""
     dtype = C.dtype
     n = C.shape[0]
-    out = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, k), dtype), jax.ShapeDtypeStruct((), dtype))
+    extra = 1 if k + 1 < n else 0
+    out = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, k + extra), dtype),
+           jax.ShapeDtypeStruct((), dtype))
     fn = functools.partial(_scipy_eigsh, C.pattern, M.pattern, k, sigma)
     return jax.pure_callback(fn, out, C.diag, C.offdiag, M.diag, M.offdiag, vmap_method="sequential")
+
+
+def _host_block(cp, mp, k, kept, sigma, tol, guard, cd, co, md, mo, neg_sigma, res_shift, x0=None):
+    """Host side of ``method="block"``: the factor of ``C - sigma M`` from (or into) the cache, then
+    :func:`jaxspectral._block_eigsh.block_shift_invert` for ``k + 1`` pairs (``lambda_{k+1}`` for the VJP) and the
+    guard Ritz vectors, which the exact VJP deflates."""
+    key = _FACTORS.digest(cp, mp, cd, co, md, mo, neg_sigma)
+    factor, lock = _FACTORS.factor(cp, mp, key, cd, co, md, mo, neg_sigma)
+    Cs = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
+    Ms = _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
+    nconv = k + 1 if k + 1 < cp.n else k
+    with lock:
+        r = block_shift_invert(Cs, Ms, nconv, sigma, res_shift=float(res_shift), tol=tol, guard=guard,
+                               x0=None if x0 is None else np.asarray(x0, np.float64), factor=factor)
+    dtype = np.asarray(cd).dtype
+    block = np.zeros((cp.n, kept), dtype)
+    m = min(kept, r.evecs.shape[1])
+    block[:, :m] = r.evecs[:, :m]
+    nxt = np.asarray(r.evals[k] if nconv > k else np.nan, dtype)
+    return (r.evals[:k].astype(dtype), block, nxt, key, np.asarray(r.restarts, np.int32),
+            np.asarray(r.converged))
+
+
+def _block_solve(C, M, k, sigma, tol, guard, res_shift, x0):
+    n = C.shape[0]
+    dtype = C.dtype
+    kept = min(block_params(k + 1 if k + 1 < n else k, n, guard)[0], n)
+    out = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, kept), dtype),
+           jax.ShapeDtypeStruct((), dtype), jax.ShapeDtypeStruct((20,), jnp.uint8),
+           jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((), jnp.bool_))
+    fn = functools.partial(_host_block, C.pattern, M.pattern, k, kept, sigma, tol, guard)
+    neg_sigma = jnp.asarray(-sigma, dtype)
+    args = (C.diag, C.offdiag, M.diag, M.offdiag, neg_sigma, jnp.asarray(res_shift, dtype))
+    if x0 is not None:
+        args = args + (jax.lax.stop_gradient(jnp.asarray(x0, dtype)),)
+    evals, block, nxt, key, restarts, ok = jax.pure_callback(fn, out, *args, vmap_method="sequential")
+    return evals, block, nxt, key, restarts, ok, neg_sigma
 
 
 class _FactorCache:
@@ -226,6 +297,13 @@ class _FactorCache:
         return np.frombuffer(h.digest(), np.uint8).copy()
 
     def solve(self, cp, mp, key, cd, co, md, mo, shift, R):
+        factor, lock = self.factor(cp, mp, key, cd, co, md, mo, shift)
+        R = np.asarray(R)
+        with lock:
+            return factor.solve(R).astype(R.dtype)
+
+    def factor(self, cp, mp, key, cd, co, md, mo, shift):
+        """``(HostFactor, lock)`` of ``C + shift M`` under digest ``key``, factorised on a miss."""
         key = np.asarray(key, np.uint8).tobytes()
         with self.lock:
             entry = self.store.get(key)
@@ -239,9 +317,7 @@ class _FactorCache:
                 entry = self.store.setdefault(key, new)  # a concurrent miss may have stored it first
                 while self._over():
                     self.store.popitem(last=False)
-        R = np.asarray(R)
-        with entry[2]:
-            return entry[0].solve(R).astype(R.dtype)
+        return entry[0], entry[2]
 
 
 _FACTORS = _FactorCache()
@@ -309,8 +385,8 @@ def _check_args(C: Any, M: Any, k: Any, method: str) -> None:
         raise TypeError(f"k must be a Python int (static), got {type(k).__name__}")
     if not 1 <= k < n:
         raise ValueError(f"k must satisfy 1 <= k < n = {n}; got k = {k}")
-    if method not in ("auto", "dense", "shift_invert", "lobpcg"):
-        raise ValueError(f"unknown method {method!r}; expected 'auto', 'dense', 'shift_invert' or 'lobpcg'")
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {', '.join(map(repr, METHODS))}")
     concrete = not any(isinstance(x, jax.core.Tracer) for x in (C.diag, C.offdiag, M.diag, M.offdiag))
     if concrete:
         # one fused device reduction and one transfer of six flags; the host copies below only on failure
@@ -353,7 +429,7 @@ def _choose(method: str, n: int, x0) -> str:
         return method
     if n <= DENSE_MAX_N:
         return "dense"
-    if jax.default_backend() == "cpu" and x0 is None:
+    if jax.default_backend() == "cpu":
         return "shift_invert"
     return "lobpcg"
 
@@ -386,18 +462,24 @@ def eigsh(
         PSD stiffness ``C`` and positive definite mass ``M`` (e.g. from :func:`jaxspectral.laplacian`).
     k : int
         Number of pairs (static), ``1 <= k < n``.
-    method : {"auto", "dense", "shift_invert", "lobpcg"}
+    method : {"auto", "dense", "shift_invert", "block", "arpack", "lobpcg"}
         ``"dense"``: full ``eigh`` of ``M^{-1/2} C M^{-1/2}`` (diagonal M) or ``L^{-1} C L^{-T}`` (``M = L L^T``,
-        fem mass); O(n^3), for small meshes. ``"shift_invert"``: SciPy ``eigsh(C, k, M, sigma)`` (ARPACK +
-        SuperLU) through a host callback (CPU speed, float64 on the host). ``"lobpcg"``: the JAX LOBPCG solver
-        (runs on any device; warm-startable with ``x0``). ``"auto"``: dense for ``n <=`` :data:`DENSE_MAX_N`,
-        else shift-invert on the CPU backend when no ``x0`` is given, else LOBPCG.
+        fem mass); O(n^3), for small meshes. ``"shift_invert"``: the host shift-invert solver, ``"block"`` for
+        ``k >=`` :data:`BLOCK_MIN_K`, else ``"arpack"``. ``"block"``: thick-restart block Lanczos on
+        ``(C - sigma M)^{-1} M`` with a sparse Cholesky factor (CHOLMOD via ``cholespy``), multi-right-hand-side
+        solves and BLAS-3 orthogonalisation, through a host callback (float64 on the host;
+        :mod:`jaxspectral._block_eigsh`); warm-startable with ``x0``. ``"arpack"``: SciPy ``eigsh(C, k, M, sigma)``
+        (ARPACK, single-vector Lanczos) with the same factor as ``OPinv``, the previous shift-invert path.
+        ``"lobpcg"``: the JAX LOBPCG solver (runs on any device; warm-startable with ``x0``). ``"auto"``: dense
+        for ``n <=`` :data:`DENSE_MAX_N`, else shift-invert on the CPU backend, else LOBPCG.
     x0 : (n, b) array, optional
-        LOBPCG starting block (``b >= k``, e.g. the previous optimisation step's eigenvectors); ignored by the
-        other methods.
+        Starting block (e.g. the previous optimisation step's eigenvectors, or ``info.block``): LOBPCG's initial
+        iterate (``b >= k``), or the block shift-invert solver's start (a random mix of its columns opens the
+        Krylov space inside the previous eigenspace). Ignored by dense and ARPACK.
     sigma : float
-        Shift of the shift-invert method (the field's standard -0.01); must be negative (``C`` is singular, and
-        ARPACK returns the eigenvalues nearest ``sigma``).
+        Shift of the shift-invert methods (the field's standard -0.01); must be negative (``C`` is singular, and
+        shift-invert returns the eigenvalues nearest ``sigma``). The exact VJP reuses the factor of
+        ``C - sigma M`` with method ``"block"``.
     tol : float, optional
         Convergence tolerance on :func:`relative_residuals` (default 1e-9 float64, 1e-2 float32: the float32
         round-off floor of the residual is about ``eps lambda_max(M^-1 C) / lambda_i``, 3e-3 to 7e-3 for LOBPCG on a
@@ -459,7 +541,9 @@ def eigsh(
     _check_args(C, M, k, method)
     tol = (1e-9 if C.dtype == jnp.float64 else 1e-2) if tol is None else float(tol)
     chosen = _choose(method, C.shape[0], x0)
-    if chosen == "shift_invert" and not float(sigma) < 0:
+    if chosen == "shift_invert":
+        chosen = "block" if k >= BLOCK_MIN_K else "arpack"
+    if chosen in ("block", "arpack") and not float(sigma) < 0:
         raise ValueError(f"sigma must be negative (got {sigma}): C is singular, and ARPACK returns the k eigenvalues "
                          "nearest a positive sigma, which are not the k smallest unless sigma <= lambda_(k-1) / 2")
     if x0 is not None:
@@ -501,15 +585,28 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
     shift = default_shift(Ms, Cs)
     iterations = jnp.asarray(0)
     block = None
+    deflation = None
+    ok = jnp.asarray(True)
     if chosen == "dense":
         w_all, U_all = _dense_full(Cs, Ms)
         evals, evecs = w_all[:k], U_all[:, :k]
         next_eval = w_all[k]
         vjp_prec, aux = "dense", (w_all, U_all)
-    elif chosen == "shift_invert":
-        evals, evecs, next_eval = _shift_invert(Cs, Ms, k, sigma)
-        # the backward pass keys the factor once (prepare) and reuses it across its CG iterations
+    elif chosen == "block":
+        evals, block, next_eval, key, iterations, ok, neg_sigma = _block_solve(Cs, Ms, k, sigma, tol / 10, guard,
+                                                                               shift, x0)
+        evecs = block[:, :k]
+        # the backward pass solves with the forward's factor of C - sigma M (the cache holds it under ``key``) and
+        # deflates the guard Ritz vectors
+        vjp_prec, aux = _apply_preconditioner, HostFactorPreconditioner(Cs, Ms, neg_sigma, key)
+        deflation = block[:, k:] if block.shape[1] > k else None
+    elif chosen == "arpack":
+        evals, U, next_eval = _shift_invert(Cs, Ms, k, sigma)
+        evecs = U[:, :k]
+        # the backward pass keys the factor once (prepare) and reuses it across its CG iterations, and deflates
+        # the (k+1)-th eigenvector, which ARPACK computed anyway (the gap to it is the one that slows CG most)
         vjp_prec, aux = _apply_preconditioner, HostFactorPreconditioner(Cs, Ms, jnp.asarray(shift))
+        deflation = U[:, k:] if U.shape[1] > k else None
     else:
         if preconditioner is None:
             preconditioner = default_preconditioner(Cs, Ms, shift)
@@ -530,13 +627,19 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
         else:
             next_eval = jnp.asarray(jnp.nan, dtype)
         vjp_prec, aux = _apply_preconditioner, preconditioner
+        deflation = block[:, k:] if block.shape[1] > k else None
     evecs = _fix_signs(evecs)
-    block = jax.lax.stop_gradient(evecs if block is None else block)
+    if block is None:
+        block = evecs
+    elif chosen == "block":
+        block = jnp.concatenate([evecs, block[:, k:]], axis=1)
+    block = jax.lax.stop_gradient(block)
     residuals = relative_residuals(Cs, Ms, evals, evecs, shift)
     # dense eigh and ARPACK shift-invert (run to machine precision, raising itself if it does not converge) are
     # not iterated to ``tol``: their residual floor grows with n (1.1e-9 at 115k vertices), so only non-finite
     # output counts as failure; ``info.residuals`` reports the attained accuracy
-    converged = jnp.isfinite(residuals) if chosen in ("dense", "shift_invert") else residuals <= tol
+    # the block solver stops on its residual estimate (tol / 10), which carries no round-off from forming C phi
+    converged = jnp.isfinite(residuals) & ok if chosen in ("dense", "block", "arpack") else residuals <= tol
     if throw:
         evals = eqx.error_if(
             evals, ~jnp.all(converged),
@@ -547,7 +650,7 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
     vjp_gap = float(np.sqrt(jnp.finfo(dtype).eps)) if gap is None else float(gap)
     split = jnp.any(cut_cluster(jax.lax.stop_gradient(evals), next_eval, vjp_gap))
     evals, evecs = attach_vjp(C, M, evals, evecs, mode=vjp, gap=vjp_gap, preconditioner=vjp_prec, aux=aux,
-                              next_eval=next_eval, throw=throw)
+                              next_eval=next_eval, throw=throw, deflation=deflation)
     info = EigshInfo(iterations, residuals, converged, block, next_eval, split)
     return evals, evecs, info
 

@@ -18,7 +18,12 @@ Derivation (``../shared/notes/eigen-vjp.md``, checked against central difference
 4. out-of-subspace (``vjp="exact"``): ``w_i`` in ``V = {w : Phi^T M w = 0}`` solves
    ``(C - lambda_i M) w_i = -(I - M Phi Phi^T) phi_bar_i``; ``Cbar += sum_i w_i phi_i^T``,
    ``Mbar -= sum_i lambda_i w_i phi_i^T``. On ``V`` the operator is positive definite while
-   ``lambda_i < lambda_{k+1}``, so a projected, preconditioned CG (batched over the k columns) solves it.
+   ``lambda_i < lambda_{k+1}``, so a projected, preconditioned CG (batched over the k columns) solves it. Its rate
+   is set by the gap ``lambda_{k+1} - lambda_i``; solvers that have the next Ritz vectors (the guard columns of
+   the block shift-invert solver and of LOBPCG) pass them as ``deflation``, and deflated CG keeps the search
+   directions A-orthogonal to them, so the gap that counts is the one to ``lambda_{k+g+1}`` (cat, k = 50, an HKS
+   loss: 25 iterations instead of 45, same gradient to 4e-11). The block shift-invert path also hands its factor
+   of ``C - sigma M`` (cached by value) to the preconditioner, so the backward pass factorises nothing.
 
 Every outer-product sum is symmetrised and evaluated only on the pattern: entry ``(p, q)`` of ``U V^T`` is
 ``sum_c U[p, c] V[q, c]``, an O(nnz k) gather. For a diagonal (lumped) mass only the diagonal is formed.
@@ -112,12 +117,19 @@ def projected_cg(
     preconditioner: Callable[[Array], Array] | None,
     tol: float,
     maxiter: int,
+    deflation: Float[Array, "n g"] | None = None,
 ) -> tuple[Float[Array, "n k"], Array, Array]:
     """Solve ``(C - evals[i] M) w_i = rhs_i`` for all i at once on ``V = {w : evecs^T M w = 0}``.
 
     ``rhs`` must satisfy ``evecs^T rhs = 0``. Preconditioned CG with the projection ``I - evecs evecs^T M``
     applied to the preconditioned residual; each column stops when its residual falls below ``tol`` times its
     right-hand side norm.
+
+    ``deflation`` (n, g), optional: vectors spanning (approximately) the next eigenvectors, ``lambda_{k+1}``
+    onwards (the guard Ritz vectors of the forward solve). Deflated CG (Saad, Yeung, Erhel and Guyomarc'h, SIAM J.
+    Sci. Comput. 21, 2000) starts from the Galerkin solution on their span and keeps the search directions
+    ``A``-orthogonal to it, so the rate is set by the gap to ``lambda_{k+g+1}`` instead of ``lambda_{k+1}``. The
+    solution is the same (CG still solves the full projected system to ``tol``); only the iteration count changes.
 
     Returns
     -------
@@ -135,10 +147,34 @@ def projected_cg(
 
     bnorm = jnp.linalg.norm(rhs, axis=0)
     thresh = tol * jnp.where(bnorm > 0, bnorm, 1.0)
-    w = jnp.zeros_like(rhs)
-    r = rhs
+    if deflation is None:
+        def deflate(z):
+            return jnp.zeros_like(z)
+
+        w = jnp.zeros_like(rhs)
+        r = rhs
+    else:
+        Z = proj(deflation)
+        CZ, MZ = C @ Z, M @ Z
+        zc, zm = Z.T @ CZ, Z.T @ MZ
+        # E_i = Z^T (C - lambda_i M) Z per column, (k, g, g): positive definite while the guard values exceed
+        # lambda_i; columns without a right-hand side (a cut cluster's) get the identity and stay zero
+        E = 0.5 * (zc + zc.T)[None] - evals[:, None, None] * (0.5 * (zm + zm.T))[None]
+        live = bnorm > 0
+        E = jnp.where(live[:, None, None], E, jnp.eye(Z.shape[1], dtype=E.dtype)[None])
+        E_inv = jnp.linalg.inv(E)
+
+        def galerkin(y):  # Z E_i^{-1} y_i per column i, y (g, k)
+            return Z @ jnp.einsum("kgh,hk->gk", E_inv, y)
+
+        def deflate(z):  # Z E_i^{-1} Z^T A_i z_i: the A_i-orthogonal projection of z on span(Z)
+            return galerkin(CZ.T @ z - (MZ.T @ z) * evals[None, :])
+
+        w = galerkin(Z.T @ rhs)
+        r = rhs - op(w)
+        r = jnp.where(live[None, :], r, 0.0)
     z = prec(r)
-    p = z
+    p = z - deflate(z)
     rz = jnp.sum(r * z, axis=0)
 
     def cond(state):
@@ -156,7 +192,7 @@ def projected_cg(
         z = prec(r)
         rz_new = jnp.sum(r * z, axis=0)
         beta = jnp.where(active & (rz != 0), rz_new / jnp.where(rz != 0, rz, 1.0), 0.0)
-        p = z + p * beta[None, :]
+        p = z - deflate(z) + p * beta[None, :]
         return w, r, p, z, rz_new, it + 1
 
     w, r, _, _, _, it = jax.lax.while_loop(cond, body, (w, r, p, z, rz, jnp.asarray(0)))
@@ -242,17 +278,17 @@ def _warn_host(cut: Any, unconverged: Any) -> None:
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _attach(config, C, M, evals, evecs, next_eval, aux):
+def _attach(config, C, M, evals, evecs, next_eval, aux, deflation):
     return evals, evecs
 
 
-def _attach_fwd(config, C, M, evals, evecs, next_eval, aux):
-    return (evals, evecs), (C, M, evals, evecs, next_eval, aux)
+def _attach_fwd(config, C, M, evals, evecs, next_eval, aux, deflation):
+    return (evals, evecs), (C, M, evals, evecs, next_eval, aux, deflation)
 
 
 def _attach_bwd(config, res, cts):
     mode, gap, cg_tol, cg_maxiter, precond_fn, throw = config
-    C, M, evals, evecs, next_eval, aux = res
+    C, M, evals, evecs, next_eval, aux, deflation = res
     lam_bar, phi_bar = cts
     lam_bar = jnp.zeros_like(evals) if lam_bar is None else lam_bar
     phi_bar = jnp.zeros_like(evecs) if phi_bar is None else phi_bar
@@ -287,7 +323,8 @@ def _attach_bwd(config, res, cts):
             def solve(r):
                 data = aux.prepare() if hasattr(aux, "prepare") else aux  # e.g. a factor key, once per solve
                 prec = None if precond_fn is None else partial(precond_fn, data)
-                w, _, conv = projected_cg(C, M, evals, evecs, r, prec, cg_tol, cg_maxiter)
+                w, _it, conv = projected_cg(C, M, evals, evecs, r, prec, cg_tol, cg_maxiter, deflation)
+
                 return w, ~jnp.all(conv)
 
             # eigenvalue-only losses have phi_bar = 0: skip the solve (and its preconditioner set-up) entirely
@@ -306,7 +343,9 @@ def _attach_bwd(config, res, cts):
     else:
         jax.debug.callback(_warn_host, touches_cut, unconverged)
     aux_bar = jax.tree_util.tree_map(_zero_cotangent, aux)
-    return C_bar, M_bar, jnp.zeros_like(evals), jnp.zeros_like(evecs), jnp.zeros_like(next_eval), aux_bar
+    deflation_bar = jax.tree_util.tree_map(_zero_cotangent, deflation)
+    return (C_bar, M_bar, jnp.zeros_like(evals), jnp.zeros_like(evecs), jnp.zeros_like(next_eval), aux_bar,
+            deflation_bar)
 
 
 _attach.defvjp(_attach_fwd, _attach_bwd)
@@ -338,6 +377,7 @@ def attach_vjp(
     aux: Any = None,
     next_eval: Any = None,
     throw: bool = True,
+    deflation: Float[Array, "n g"] | None = None,
 ) -> tuple[Float[Array, " k"], Float[Array, "n k"]]:
     """Return ``(evals, evecs)`` unchanged, differentiable with respect to ``C`` and ``M`` by the rule above.
 
@@ -366,6 +406,9 @@ def attach_vjp(
     throw : bool
         On a cotangent touching a cut cluster, or an unconverged projected-CG column: raise
         (``equinox.error_if``, also under ``jit``) if True, else warn (:class:`GradientWarning`) from the host.
+    deflation : (n, g) array, optional
+        Approximations of the eigenvectors after the k-th (the forward solver's guard vectors): the exact mode's
+        projected CG deflates them (:func:`projected_cg`), same solution in fewer iterations.
     """
     if mode not in ("exact", "truncated"):
         raise ValueError(f"vjp must be 'exact' or 'truncated', got {mode!r}")
@@ -381,4 +424,8 @@ def attach_vjp(
     aux = jax.lax.stop_gradient(aux)
     next_eval = jnp.asarray(jnp.nan if next_eval is None else next_eval, evals.dtype)
     next_eval = jax.lax.stop_gradient(next_eval)
-    return _attach(config, C, M, evals, evecs, next_eval, aux)
+    if deflation is not None:
+        deflation = jax.lax.stop_gradient(jnp.asarray(deflation, dtype))
+        if deflation.ndim != 2 or deflation.shape[0] != evecs.shape[0] or deflation.shape[1] == 0:
+            deflation = None
+    return _attach(config, C, M, evals, evecs, next_eval, aux, deflation)

@@ -12,7 +12,7 @@ import scipy.sparse.linalg
 
 import jaxspectral as js
 
-METHODS = ("dense", "shift_invert", "lobpcg")
+METHODS = ("dense", "block", "lobpcg")  # "shift_invert" runs "arpack" below BLOCK_MIN_K pairs (tested elsewhere)
 
 
 def _scipy_reference(C, M, k):
@@ -122,7 +122,7 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="mass matrix is not positive definite: diagonal entry 3"):
         js.eigsh(C, js.SymmetricSparse(M.pattern, M.diag.at[3].set(0.0), M.offdiag), 4)
     with pytest.raises(ValueError, match="unknown method"):
-        js.eigsh(C, M, 4, method="arpack")
+        js.eigsh(C, M, 4, method="superlu")
     with pytest.raises(TypeError, match="SymmetricSparse"):
         js.eigsh(C.todense(), M, 4)
     with pytest.raises(ValueError, match="stiffness off-diagonal entry 5 is nan"):
@@ -248,7 +248,7 @@ def test_iterative_exact_vjp_equals_dense(shared_data):
             grads[method, vjp] = np.asarray(jax.grad(heat_loss)(mesh.vertices))
     ref = grads["dense", "exact"]
     scale = np.abs(ref).max()
-    for method in ("shift_invert", "lobpcg"):
+    for method in ("block", "lobpcg"):
         assert np.abs(grads[method, "exact"] - ref).max() < 1e-6 * scale
     # the truncated mode drops the out-of-subspace term: a measurable, reported difference
     trunc_err = np.abs(grads["dense", "truncated"] - ref).max() / scale

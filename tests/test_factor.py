@@ -5,7 +5,7 @@ import pytest
 import scipy.sparse
 
 import jaxspectral as js
-from jaxspectral import _factor
+from jaxspectral import _eigsh, _factor
 
 
 def _shifted(mesh):
@@ -59,6 +59,7 @@ def test_shift_invert_same_with_either_factor(monkeypatch):
 
     monkeypatch.setattr(_factor, "_cholespy", None)  # as where the wheel is missing
     monkeypatch.setattr("jaxspectral._eigsh.factorize_spd", spy)
+    _eigsh._FACTORS.store.clear()  # the forward's factor is cached by value: make the second solve factor again
     lu = js.spectrum(mesh, 12, method="shift_invert")[0]
     assert kinds == ["superlu"]  # the callback ran again, on the fallback factor
     np.testing.assert_allclose(np.asarray(lu), np.asarray(ref), rtol=1e-10, atol=1e-10)

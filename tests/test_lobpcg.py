@@ -161,7 +161,7 @@ def test_eigsh_info_block_is_the_warm_start():
     np.testing.assert_allclose(np.asarray(w), np.asarray(js.eigsh(C, M, k, method="shift_invert")[0]), rtol=1e-9,
                                atol=1e-10)
     _, U_si, si = js.eigsh(C, M, k, method="shift_invert", return_info=True)
-    np.testing.assert_array_equal(np.asarray(si.block), np.asarray(U_si))
+    np.testing.assert_array_equal(np.asarray(si.block[:, :k]), np.asarray(U_si))  # then its guard Ritz vectors
 
 
 def test_non_convergence_is_reported(sphere3):

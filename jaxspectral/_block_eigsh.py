@@ -1,0 +1,328 @@
+"""Host block eigensolver for the shift-inverted pencil: thick-restart block Lanczos on ``(C - sigma M)^{-1} M``.
+
+The solver behind ``eigsh(method="shift_invert")``, the CPU default of ``method="auto"`` above the dense limit.
+ARPACK (``method="arpack"``) applies the inverse one vector at a time and reorthogonalises with matrix-vector products
+(BLAS-2): on the cat subdivided twice (115k vertices, k = 100) its 255 single-vector solves take 2 s of a 19 s call
+(one core), the rest is its own dense work. Here the Krylov space is built a block of ``b`` vectors at a time: one
+multi-right-hand-side solve per block with the sparse Cholesky factor (CHOLMOD solves an 8-column block at 2.4x
+(cat) / 1.9x (115k) less time per column than one vector), block classical Gram-Schmidt with the DGKS second pass and
+a Cholesky QR (matrix-matrix products, BLAS-3), a Rayleigh-Ritz step on the projected matrix (which comes for free
+from the orthogonalisation coefficients) and a thick restart that keeps the ``k + guard`` best Ritz vectors.
+
+Krylov relation. A diagonal (lumped) mass ``D`` is folded into the coordinates (``u = D^{1/2} v``), so the operator
+``D^{1/2} (C - sigma D)^{-1} D^{1/2}`` is symmetric and the products need no mass scaling; a general ``M`` keeps the
+``M`` inner product. With ``OP = (C - sigma M)^{-1} M`` (eigenvalues ``theta = 1 / (lambda - sigma)``) and an
+orthonormal basis ``V``, every applied block satisfies ``OP V_j = V H_j + V_new R_j``; the coefficients form
+``OP V_applied = V_all T`` (arrow-plus-band after a restart), so the Ritz pairs and their residuals need no further
+products: a Ritz vector ``y = V s`` has ``r = OP y - theta y = V_last (T_last s)``.
+
+Convergence and the last step. After one more inverse step (``y' = OP y / theta``) the residual is
+``C y' - lambda M y' = (lambda - sigma)^2 M r``; a pair has converged when its relative size (the formula of
+:func:`jaxspectral.relative_residuals`) is at most ``tol``. The wanted vectors then get that step as an explicit
+block solve, and a Rayleigh-Ritz step of ``(C, M)`` on them (ARPACK's mode-3 purification, but with a fresh solve:
+taken from the Krylov relation, whose round-off is the solves' own, it left residuals of 2.6e-9 on the cat at
+k = 100, against 7e-11). The estimate carries no round-off from forming ``C y``, whose floor (``eps ||C|| / lambda``,
+about 1e-9 at 115k vertices for the constant vector) limits the directly computed residual, as for ARPACK.
+
+Everything here is NumPy / SciPy on float64 arrays; the JAX entry point wraps it in one ``pure_callback``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+
+from ._factor import HostFactor, factorize_spd
+
+__all__ = ["BlockResult", "block_shift_invert", "block_params"]
+
+_REORTH = 1.0 / 0.717  # DGKS: a second Gram-Schmidt pass when the first cancelled more than this ratio
+
+
+class BlockResult(NamedTuple):
+    """Output of :func:`block_shift_invert` (float64 NumPy arrays).
+
+    Attributes
+    ----------
+    evals : (p,) ascending eigenvalues; the first ``nconv`` converged, the rest guard Ritz values (upper bounds).
+    evecs : (n, p) ``M``-orthonormal Ritz vectors.
+    residuals : (p,) relative residual estimates after the last inverse step (see the module docstring).
+    restarts : int, number of Rayleigh-Ritz cycles.
+    applied : int, number of columns the inverse was applied to (solves).
+    converged : bool, whether the first ``nconv`` pairs met ``tol``.
+    """
+
+    evals: np.ndarray
+    evecs: np.ndarray
+    residuals: np.ndarray
+    restarts: int
+    applied: int
+    converged: bool
+
+
+def block_params(nconv: int, n: int, guard: int | None = None, block: int | None = None,
+                 growth: float = 2.5) -> tuple[int, int, int]:
+    """``(kept, block, max_basis)``: Ritz vectors kept at a restart (``nconv + guard``), block width and the basis
+    size at which the solver restarts, for ``nconv`` wanted pairs of an ``n``-row problem.
+
+    Defaults (measured on the cat, k = 100 / 200, CPU time against ARPACK with the same factor, one BLAS thread,
+    a shared machine): ``guard = max(8, nconv // 5)``, block 8, basis ``kept + growth * nconv`` (``growth =
+    2.5``). Blocks of 8 / 12 / 16 took 0.83 / 1.30 / 1.02x (k = 100) and 0.89 / 0.80 / 1.17x (k = 200) of ARPACK's
+    time: narrower blocks need fewer solves (k = 100, growth 2: 429 / 645 / 853 / 1125 columns at b = 4 / 8 / 16 /
+    32) but run their products at a lower rate.
+    """
+    guard = max(8, nconv // 5) if guard is None else int(guard)
+    b = 8 if block is None else int(block)
+    kept = nconv + guard
+    mmax = kept + max(int(growth * nconv), 4 * b)
+    mmax = kept + b * max(1, -(-(mmax - kept) // b))  # a whole number of blocks beyond the kept ones
+    return kept, b, mmax
+
+
+def _mass_mul(M):
+    if scipy.sparse.issparse(M):
+        d = M.diagonal()
+        if M.nnz == np.count_nonzero(d) and M.nnz == M.shape[0]:  # diagonal (lumped) mass
+            return lambda X: d[:, None] * X
+        Mc = scipy.sparse.csr_matrix(M)
+        return lambda X: Mc @ X
+    d = np.asarray(M, np.float64)
+    return lambda X: d[:, None] * X
+
+
+class _Space:
+    """Coordinates of the Krylov basis. A diagonal (lumped) mass ``M = D`` is folded in, ``u = D^{1/2} v``: the
+    operator ``D^{1/2} (C - sigma D)^{-1} D^{1/2}`` is symmetric and the inner product Euclidean, so the
+    Gram-Schmidt products need no mass scaling. A general ``M`` keeps ``v`` and the ``M`` inner product."""
+
+    def __init__(self, M, factor: HostFactor):
+        self.factor = factor
+        self.mmul = _mass_mul(M)
+        d = M.diagonal() if scipy.sparse.issparse(M) else np.asarray(M, np.float64)
+        self.diagonal = not scipy.sparse.issparse(M) or (M.nnz == np.count_nonzero(d) == M.shape[0])
+        self.sq = np.sqrt(d) if self.diagonal else None
+
+    def op(self, U: np.ndarray) -> np.ndarray:
+        if self.diagonal:
+            return self.sq[:, None] * self.factor.solve(np.ascontiguousarray(self.sq[:, None] * U))
+        return self.factor.solve(np.ascontiguousarray(self.mmul(U)))
+
+    def ip(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+        """``X^T M Y`` in real terms."""
+        return X.T @ Y if self.diagonal else X.T @ self.mmul(Y)
+
+    def norms(self, X: np.ndarray) -> np.ndarray:
+        return np.sqrt(np.einsum("ij,ij->j", X, X if self.diagonal else self.mmul(X)))
+
+    def real(self, U: np.ndarray) -> np.ndarray:
+        return U / self.sq[:, None] if self.diagonal else U
+
+    def coords(self, X: np.ndarray) -> np.ndarray:
+        return X * self.sq[:, None] if self.diagonal else X
+
+    def mass_real(self, U: np.ndarray) -> np.ndarray:
+        """``M v`` for the real vectors ``v`` of coordinates ``U``."""
+        return U * self.sq[:, None] if self.diagonal else self.mmul(U)
+
+
+def _orthonormalize(W: np.ndarray, space: _Space, rng: np.random.Generator, against: np.ndarray | None = None):
+    """``W = Q R`` with ``Q`` orthonormal in the space's inner product (Cholesky QR, twice). Numerically dependent
+    directions (an invariant subspace was reached) are dropped from ``R`` and replaced in ``Q`` by random ones
+    orthogonalised against ``against`` and the kept ones, so the block keeps its width (their rows of ``R`` are
+    zero)."""
+    b = W.shape[1]
+    R = np.eye(b)
+    Q = W
+    for _ in range(2):
+        G = space.ip(Q, Q)
+        G = 0.5 * (G + G.T)
+        try:
+            L = np.linalg.cholesky(G)
+        except np.linalg.LinAlgError:
+            L = None
+        if L is None or np.min(np.abs(np.diag(L))) < 1e-7 * np.sqrt(np.max(np.diag(G))):
+            return _orthonormalize_robust(W, space, rng, against)
+        Q = Q @ np.linalg.inv(L).T  # a b x b triangle: its inverse is cheaper to apply than a triangular solve
+        R = L.T @ R
+    return np.asfortranarray(Q), R
+
+
+def _orthonormalize_robust(W, space, rng, against):
+    b = W.shape[1]
+    G = space.ip(W, W)
+    s, U = np.linalg.eigh(0.5 * (G + G.T))
+    keep = s > 1e-14 * max(s.max(), 1e-300)
+    s_k, U_k = s[keep], U[:, keep]
+    Q = W @ (U_k / np.sqrt(s_k))
+    R = np.zeros((b, b))
+    R[: keep.sum()] = (U_k * np.sqrt(s_k)).T
+    fill = b - Q.shape[1]
+    if fill:
+        X = rng.standard_normal((W.shape[0], fill))
+        for basis in (against, Q):
+            if basis is not None and basis.shape[1]:
+                for _ in range(2):
+                    X -= basis @ space.ip(basis, X)
+        Xq, _ = _orthonormalize(X, space, rng, None)
+        Q = np.concatenate([Q, Xq], axis=1)
+    # one more pass keeps Q orthonormal to working precision
+    G = space.ip(Q, Q)
+    L = np.linalg.cholesky(0.5 * (G + G.T))
+    Q = scipy.linalg.solve_triangular(L, Q.T, lower=True).T
+    R = L.T @ R
+    return np.asfortranarray(Q), R
+
+
+def block_shift_invert(
+    C: scipy.sparse.spmatrix,
+    M: scipy.sparse.spmatrix,
+    nconv: int,
+    sigma: float,
+    *,
+    res_shift: float,
+    tol: float = 1e-10,
+    guard: int | None = None,
+    block: int | None = None,
+    x0: np.ndarray | None = None,
+    factor: HostFactor | None = None,
+    max_restarts: int = 200,
+    seed: int = 0,
+    growth: float = 2.5,
+) -> BlockResult:
+    """The ``nconv`` smallest eigenpairs of ``C phi = lambda M phi`` (plus ``guard`` Ritz pairs), by thick-restart
+    block Lanczos on the shift-inverted operator ``(C - sigma M)^{-1} M``.
+
+    Parameters
+    ----------
+    C, M : scipy.sparse matrices (n, n)
+        Symmetric PSD stiffness and SPD mass (float64).
+    nconv : int
+        Pairs that must converge (``eigsh`` asks for ``k + 1``: ``lambda_{k+1}`` feeds the VJP's cluster test).
+    sigma : float
+        Shift, below the smallest eigenvalue (``C - sigma M`` positive definite).
+    res_shift : float
+        The ``shift`` of the relative residual ``||C y - lambda M y|| / ((|lambda| + shift) ||M y||)``.
+    tol : float
+        Convergence tolerance on the relative residual estimate of each of the ``nconv`` pairs.
+    guard, block : int, optional
+        Extra Ritz pairs kept at restarts and block width (:func:`block_params`).
+    x0 : (n, c) array, optional
+        Warm start (e.g. the previous solve's vectors): its columns (at most ``nconv + guard``) form the first block.
+    factor : HostFactor, optional
+        A factorisation of ``C - sigma M`` (made here when omitted).
+    max_restarts : int
+        Cap on Rayleigh-Ritz cycles; the result then has ``converged=False``.
+    seed : int
+        Seed of the random start (deterministic).
+
+    Returns
+    -------
+    BlockResult
+    """
+    n = C.shape[0]
+    kept, b, mmax = block_params(nconv, n, guard, block, growth)
+    if factor is None:
+        factor = factorize_spd(scipy.sparse.csr_matrix(C - sigma * M))
+    if mmax + 2 * b > n:  # too small for a Krylov basis of that size: dense, all pairs
+        return _dense(C, M, kept, sigma, res_shift)
+    space = _Space(M, factor)
+    rng = np.random.default_rng(seed)
+    V = np.empty((n, mmax + 2 * b), order="F")  # the first cycle may end up to a block past mmax
+    T = np.zeros((mmax + 2 * b, mmax + b))
+    if x0 is not None and x0.shape[1] >= 1:
+        # a warm start: a random mix of the previous vectors, so the Krylov space grows inside (nearly) the wanted
+        # invariant subspace; a block of width b keeps the solver's cost per step
+        X0 = space.coords(np.asarray(x0, np.float64)[:, :kept])
+        X0 = X0 @ rng.standard_normal((X0.shape[1], b)) + 1e-8 * rng.standard_normal((n, b)) * np.std(X0)
+    else:
+        X0 = rng.standard_normal((n, b))
+    Q, _ = _orthonormalize(X0, space, rng)
+    V[:, :b] = Q
+    m_app, m_tot = 0, b  # columns with OP applied; columns in the basis
+    applied = 0
+    restarts = 0
+    reorth = 0
+    while True:
+        # expand: apply OP to the newest block, orthogonalise against the basis, append
+        while m_app < mmax:
+            lo, hi = m_app, m_tot
+            W = space.op(V[:, lo:hi])
+            applied += hi - lo
+            Vb = V[:, :m_tot]
+            # classical block Gram-Schmidt, then Cholesky QR of the remainder, and a second pass on the normalised
+            # block unless the first cancelled little (||W|| / sigma_min(R) below _REORTH, the DGKS criterion that
+            # ARPACK uses). One pass alone leaves the block about that ratio (2.5-4 on meshes) times the basis's own
+            # loss of orthogonality from orthogonal, so the loss compounds: a factor 2 per block on a torus, whose
+            # restarts then stalled, and 7e-9 after one cycle on the cat when only every sixth block had two passes
+            n0 = np.max(space.norms(W))
+            H = space.ip(Vb, W)
+            W -= Vb @ H
+            Q, R = _orthonormalize(W, space, rng, Vb)
+            if n0 > _REORTH * np.linalg.svd(R, compute_uv=False)[-1]:
+                h = space.ip(Vb, Q)
+                Q -= Vb @ h
+                Q, R2 = _orthonormalize(Q, space, rng, Vb)
+                H += h @ R
+                R = R2 @ R
+                reorth += 1
+            T[:m_tot, lo:hi] = H
+            T[m_tot:m_tot + b, lo:hi] = R
+            V[:, m_tot:m_tot + b] = Q
+            m_app, m_tot = hi, m_tot + b
+        restarts += 1
+        # Rayleigh-Ritz on the applied part
+        Tm = T[:m_app, :m_app]
+        theta, S = np.linalg.eigh(0.5 * (Tm + Tm.T))
+        order = np.argsort(theta)[::-1]
+        theta, S = theta[order[:kept]], S[:, order[:kept]]
+        lam = sigma + 1.0 / theta
+        Y = V[:, :m_app] @ S
+        Vlast = V[:, m_app:m_tot]
+        Blast = T[m_app:m_tot, :m_app] @ S  # (b, kept): OP y_i - theta_i y_i = Vlast @ Blast[:, i]
+        # after purification (y' = OP y / theta) the residual is C y' - lambda M y' = (lambda - sigma)^2 M r with
+        # r = OP y - theta y = Vlast Blast s: its relative size, from the Gram matrix of M Vlast
+        MVl = space.mass_real(Vlast)
+        G2 = MVl.T @ MVl
+        mr = np.sqrt(np.maximum(np.einsum("ji,jk,ki->i", Blast, G2, Blast), 0.0))
+        my = np.linalg.norm(space.mass_real(Y), axis=0)
+        res_p = (lam - sigma) ** 2 * mr / ((np.abs(lam) + res_shift) * my)
+        ok = res_p <= tol
+        done = bool(np.all(ok[:nconv]))
+        if done or restarts >= max_restarts:
+            # one explicit inverse step and a Rayleigh-Ritz of (C, M) on the wanted vectors (the purification of
+            # ARPACK's mode 3, with a fresh solve instead of the Krylov relation, whose round-off, the solves' own,
+            # would stay in the residual: 2.6e-9 against 7e-11 on the cat at k = 100)
+            lam_p, Y_p = _purify(C, space, space.real(space.op(Y[:, :nconv])))
+            applied += nconv
+            lam = np.concatenate([lam_p, lam[nconv:]])
+            Y = np.concatenate([Y_p, space.real(Y[:, nconv:])], axis=1)
+            return BlockResult(lam, Y, res_p, restarts, applied, done)
+        # thick restart: the kept Ritz vectors, then the last block (not yet applied)
+        nb = m_tot - m_app
+        V[:, kept:kept + nb] = Vlast
+        V[:, :kept] = Y
+        T[:] = 0.0
+        T[:kept, :kept] = np.diag(theta)
+        T[kept:kept + nb, :kept] = Blast
+        m_app, m_tot = kept, kept + nb
+
+
+def _purify(C, space: _Space, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rayleigh-Ritz of the pencil ``(C, M)`` on ``Y`` (the Ritz vectors after one inverse step, which damps the
+    high-frequency round-off that ``C`` amplifies in the residual); ascending values, ``M``-orthonormal vectors."""
+    A = Y.T @ (C @ Y)
+    B = Y.T @ space.mmul(Y)
+    w, S = scipy.linalg.eigh(0.5 * (A + A.T), 0.5 * (B + B.T))
+    return w, Y @ S
+
+
+def _dense(C, M, kept, sigma, res_shift) -> BlockResult:
+    w, U = scipy.linalg.eigh(C.toarray(), M.toarray() if scipy.sparse.issparse(M) else np.diag(M))
+    kept = min(kept, C.shape[0])
+    w, U = w[:kept], U[:, :kept]
+    r = C @ U - (M @ U) * w[None, :]
+    res = np.linalg.norm(r, axis=0) / ((np.abs(w) + res_shift) * np.linalg.norm(M @ U, axis=0))
+    return BlockResult(w, U, res, 0, 0, True)

@@ -1,0 +1,132 @@
+"""The host block shift-invert eigensolver (``eigsh(method="block")``, which ``"shift_invert"`` and the CPU default
+``"auto"`` run for ``k >= BLOCK_MIN_K``) and the deflated
+projected CG of the exact VJP: accuracy against dense references, warm starts, the ARPACK path kept as
+``method="arpack"``, and the deflated solve's equality with the plain one."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg
+
+import jaxspectral as js
+from jaxspectral._block_eigsh import block_params, block_shift_invert
+from jaxspectral._eigsh import HostFactorPreconditioner, default_shift
+from jaxspectral._eigvjp import projected_cg
+
+
+@pytest.fixture(scope="module")
+def torus():
+    return js.shapes.torus(30, 12)  # 360 vertices, double eigenvalues (rotational symmetry)
+
+
+@pytest.fixture(scope="module")
+def small_torus():
+    return js.shapes.torus(20, 8)  # 160 vertices; lambda_8 = 8.64 < lambda_9 = 9.28 (k = 8 ends a cluster)
+
+
+@pytest.mark.parametrize("mass", ["lumped", "fem"])
+def test_host_solver_matches_dense(torus, mass):
+    C, M = js.laplacian(torus, mass=mass)
+    Cs, Ms = C.to_scipy(), M.to_scipy()
+    ref = scipy.linalg.eigh(Cs.toarray(), Ms.toarray(), eigvals_only=True)[:21]
+    r = block_shift_invert(Cs, Ms, 21, -0.01, res_shift=float(default_shift(M, C)), tol=1e-10)
+    assert r.converged and r.restarts >= 1
+    kept = block_params(21, 360)[0]
+    assert r.evals.shape == (kept,) and r.evecs.shape == (360, kept)
+    np.testing.assert_allclose(r.evals[1:21], ref[1:], rtol=1e-10)
+    assert abs(r.evals[0]) < 1e-10
+    U, w = r.evecs[:, :21], r.evals[:21]
+    assert np.abs(U.T @ (Ms @ U) - np.eye(21)).max() < 1e-12
+    res = np.linalg.norm(Cs @ U - (Ms @ U) * w, axis=0) / ((np.abs(w) + 0.1) * np.linalg.norm(Ms @ U, axis=0))
+    assert res.max() < 1e-9
+
+
+def test_host_solver_warm_start_needs_fewer_solves(torus):
+    C, M = js.laplacian(torus)
+    Cs, Ms = C.to_scipy(), M.to_scipy()
+    s = float(default_shift(M, C))
+    cold = block_shift_invert(Cs, Ms, 21, -0.01, res_shift=s)
+    moved = torus.replace(vertices=torus.vertices * jnp.asarray([[1.0, 1.0, 1.001]]))
+    C2, M2 = js.laplacian(moved)
+    again = block_shift_invert(C2.to_scipy(), M2.to_scipy(), 21, -0.01, res_shift=s)
+    warm = block_shift_invert(C2.to_scipy(), M2.to_scipy(), 21, -0.01, res_shift=s, x0=cold.evecs)
+    assert warm.converged and again.converged
+    assert warm.applied < again.applied, (warm.applied, again.applied)
+    np.testing.assert_allclose(warm.evals[1:21], again.evals[1:21], rtol=1e-10)
+
+
+def test_eigsh_block_and_arpack_agree(torus):
+    C, M = js.laplacian(torus)
+    w, U, info = js.eigsh(C, M, 20, method="block", return_info=True)
+    wa, Ua, infoa = js.eigsh(C, M, 20, method="arpack", return_info=True)
+    np.testing.assert_allclose(w[1:], wa[1:], rtol=1e-10)
+    np.testing.assert_allclose(float(info.next_eigenvalue), float(infoa.next_eigenvalue), rtol=1e-10)
+    assert bool(jnp.all(info.converged)) and float(jnp.max(info.residuals)) < 1e-9
+    assert info.block.shape == (360, block_params(21, 360)[0]) and int(info.iterations) >= 1
+    np.testing.assert_array_equal(np.asarray(info.block[:, :20]), np.asarray(U))
+    # same eigenspaces (the torus has double eigenvalues, whose bases are arbitrary): the spectral projectors
+    kk = js.complete_cluster_k(w, 5)
+    P, Pa = U[:, :kk] @ U[:, :kk].T, Ua[:, :kk] @ Ua[:, :kk].T
+    assert float(jnp.abs(P - Pa).max()) < 1e-8 * float(jnp.abs(Pa).max())
+    # "shift_invert" picks ARPACK below BLOCK_MIN_K pairs (no cycles counted, eigenvectors only) and the block
+    # solver from there on
+    _, _, small = js.eigsh(C, M, 20, method="shift_invert", return_info=True)
+    assert int(small.iterations) == 0 and small.block.shape == (360, 20)
+    from jaxspectral._eigsh import BLOCK_MIN_K
+
+    _, _, large = js.eigsh(C, M, BLOCK_MIN_K, method="shift_invert", return_info=True)
+    assert int(large.iterations) >= 1 and large.block.shape[1] > BLOCK_MIN_K
+    # warm start through eigsh: the previous block as x0, same pairs
+    w2, _, info2 = js.eigsh(C, M, 20, method="block", x0=info.block, return_info=True)
+    np.testing.assert_allclose(w2[1:], w[1:], rtol=1e-10)
+    assert bool(jnp.all(info2.converged))
+
+
+def test_deflated_projected_cg_same_solution_fewer_iterations(small_torus):
+    C, M = js.laplacian(small_torus)
+    k = 8
+    w, U, info = js.eigsh(C, M, k, method="block", return_info=True)
+    rhs = jax.random.normal(jax.random.key(0), U.shape, U.dtype)
+    rhs = rhs - M @ (U @ (U.T @ rhs))
+    prec = HostFactorPreconditioner(C, M, jnp.asarray(0.01)).prepare()
+    plain, it0, ok0 = jax.jit(lambda r: projected_cg(C, M, w, U, r, prec, 1e-10, 300))(rhs)
+    deflated = jax.jit(lambda r, Z: projected_cg(C, M, w, U, r, prec, 1e-10, 300, deflation=Z))
+    Z = info.block[:, k:]
+    defl, it1, ok1 = deflated(rhs, Z)
+    assert bool(jnp.all(ok0)) and bool(jnp.all(ok1))
+    assert int(it1) < int(it0), (int(it1), int(it0))
+    np.testing.assert_allclose(np.asarray(defl), np.asarray(plain), rtol=0, atol=1e-9 * float(jnp.abs(plain).max()))
+    # a poor deflation space (random vectors) changes the iteration count, not the solution
+    other, _, ok2 = deflated(rhs, jax.random.normal(jax.random.key(1), Z.shape, U.dtype))
+    assert bool(jnp.all(ok2))
+    np.testing.assert_allclose(np.asarray(other), np.asarray(plain), rtol=0, atol=1e-9 * float(jnp.abs(plain).max()))
+
+
+@pytest.mark.slow  # ~9 s (two compiled gradients); the solver-independent VJP is checked in test_eigsh.py
+def test_eigenvector_gradient_same_as_arpack_path(small_torus):
+    """The exact VJP with the forward's factor and the guard vectors deflated: same gradient as the ARPACK path
+    (undeflated CG on the default-shift factor)."""
+    times = jnp.asarray([0.01, 0.1])
+
+    def loss(v, method):
+        w, U = js.spectrum(small_torus.replace(vertices=v), 8, method=method)
+        return jnp.sum(js.hks(w, U, times) ** 2)
+
+    g = jax.grad(loss)(small_torus.vertices, "block")
+    ga = jax.grad(loss)(small_torus.vertices, "arpack")
+    assert float(jnp.linalg.norm(g - ga) / jnp.linalg.norm(ga)) < 1e-8
+
+
+def test_host_shift_invert_matches_arpack(torus):
+    from jaxspectral._eigsh import arpack_shift_invert, host_shift_invert
+
+    C, M = js.laplacian(torus)
+    w, U = host_shift_invert(C.to_scipy(), M.to_scipy(), 20, -0.01)
+    wa, _ = arpack_shift_invert(C.to_scipy(), M.to_scipy(), 20, -0.01)
+    assert w.shape == (20,) and U.shape == (360, 20)
+    np.testing.assert_allclose(w[1:], wa[1:], rtol=1e-10)
+    with pytest.raises(ValueError, match="sigma must be negative"):
+        host_shift_invert(C.to_scipy(), M.to_scipy(), 20, 0.5)
