@@ -32,6 +32,7 @@ from ._descriptors import subsample_columns as subsample_columns
 from ._descriptors import wks as wks
 from ._descriptors import wks_energies as wks_energies
 from ._descriptors import wks_landmarks as wks_landmarks
+from ._eigsh import BLOCK_MIN_K as BLOCK_MIN_K
 from ._eigsh import DENSE_MAX_N as DENSE_MAX_N
 from ._eigsh import EigshInfo as EigshInfo
 from ._eigsh import HostFactorPreconditioner as HostFactorPreconditioner

@@ -20,7 +20,14 @@ import scipy.sparse
 
 from ._conversions import _default_block, _host_nearest_neighbors
 from ._descriptors import _signature_set, _unit_mass_norm
-from ._eigsh import DENSE_MAX_N, _dense_diagonal_mass, _fix_signs, arpack_shift_invert
+from ._eigsh import (
+    BLOCK_MIN_K,
+    DENSE_MAX_N,
+    _dense_diagonal_mass,
+    _fix_signs,
+    arpack_shift_invert,
+    host_shift_invert,
+)
 from ._fmaps import (
     _WEIGHT_NAMES,
     FmapData,
@@ -121,13 +128,14 @@ def orientation_operators(vertices: np.ndarray, faces: np.ndarray, descr: np.nda
 
 def smallest_eigenpairs(C: scipy.sparse.csr_matrix, mass: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` smallest pairs of ``C phi = lambda diag(mass) phi``, M-orthonormal, signs as ``eigsh``'s: dense
-    ``eigh`` up to ``DENSE_MAX_N`` vertices, ARPACK shift-invert above (``eigsh(method="auto")``'s choice on the
-    CPU)."""
+    ``eigh`` up to ``DENSE_MAX_N`` vertices, shift-invert above (``eigsh(method="auto")``'s choice on the CPU: the
+    block solver from ``BLOCK_MIN_K`` pairs on, ARPACK below)."""
     if C.shape[0] <= DENSE_MAX_N:
         evals, evecs = _dense_diagonal_mass(C.toarray(), mass, np)
         evals, evecs = evals[:k], evecs[:, :k]
     else:
-        evals, evecs = arpack_shift_invert(C, scipy.sparse.diags(mass).tocsr(), k, SIGMA)
+        solve = host_shift_invert if k >= BLOCK_MIN_K else arpack_shift_invert
+        evals, evecs = solve(C, scipy.sparse.diags(mass).tocsr(), k, SIGMA)
     return evals, _fix_signs(evecs, np)
 
 

@@ -3,8 +3,10 @@ libraries of the test extra (a failed import is a failure in CI, not a skip)."""
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
+import sys
 
 # JAX's CPU eigh calls OpenBLAS, whose threads fight XLA's on small machines (a 360 x 360 eigh: 1.9 s instead
 # of 25 ms under load); one BLAS thread per process keeps test times sane. Must be set before numpy loads.
@@ -42,6 +44,47 @@ def import_oracle(name: str):
 def oracle():
     """``oracle("igl")`` imports an oracle library: skip outside CI when missing, fail in CI (:func:`import_oracle`)."""
     return import_oracle
+
+
+@contextlib.contextmanager
+def geomfum_backend(name: str):
+    """geomfum (an oracle of the ``oracle`` extra) with the array backend ``name`` (``"numpy"`` or ``"pytorch"``):
+    its gsops layer reads ``GEOMSTATS_BACKEND`` once, at import, so within the block gsops and geomfum are imported
+    afresh with that backend (gsops' import hook, which it appends to ``sys.meta_path``, included), and the modules
+    of before are restored after it (tests need both backends, in any order, in one process)."""
+    ours = lambda mod: mod.split(".")[0] in ("gsops", "geomfum")  # noqa: E731
+    saved = {k: v for k, v in sys.modules.items() if ours(k)}
+    meta_path = list(sys.meta_path)
+    env = os.environ.get("GEOMSTATS_BACKEND")
+    for k in saved:
+        del sys.modules[k]
+    sys.meta_path[:] = [f for f in meta_path if not ours(type(f).__module__)]
+    os.environ["GEOMSTATS_BACKEND"] = name
+    try:
+        yield
+    finally:
+        for k in [k for k in sys.modules if ours(k)]:
+            del sys.modules[k]
+        sys.modules.update(saved)
+        sys.meta_path[:] = meta_path
+        if env is None:
+            os.environ.pop("GEOMSTATS_BACKEND", None)
+        else:
+            os.environ["GEOMSTATS_BACKEND"] = env
+
+
+@pytest.fixture
+def geomfum_numpy():
+    """geomfum imported with its numpy backend for the test (:func:`geomfum_backend`)."""
+    with geomfum_backend("numpy"):
+        yield
+
+
+@pytest.fixture
+def geomfum_pytorch():
+    """geomfum imported with its pytorch backend for the test (:func:`geomfum_backend`)."""
+    with geomfum_backend("pytorch"):
+        yield
 
 
 def _shared_dir() -> Path | None:

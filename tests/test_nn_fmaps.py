@@ -271,14 +271,14 @@ def test_gradients_through_other_solvers(pair, net):
 # -- oracles (torch): geomfum's ForwardFunctionalMap, DiffusionNet's and ULRSSM's layers ------------------------------
 
 
-def _torch_geomfum(monkeypatch):
+def _torch_geomfum():
+    """torch and geomfum's layer module; the tests that call this take the ``geomfum_pytorch`` fixture (geomfum
+    imported with its pytorch array backend, conftest.py)."""
     torch = pytest.importorskip("torch", reason="needs the oracle extra (make oracle)")
-    monkeypatch.setenv("GEOMSTATS_BACKEND", "pytorch")  # geomfum's array backend, read once at its first import
     geomfum_ffm = pytest.importorskip("geomfum.forward_functional_map", reason="needs the oracle extra (make oracle)")
     import gsops.backend
 
-    if "pytorch" not in gsops.backend.__name__:
-        pytest.skip(f"geomfum was imported with the {gsops.backend.__name__} backend in this process")
+    assert "pytorch" in gsops.backend.__name__, gsops.backend.__name__
     return torch, geomfum_ffm
 
 
@@ -292,8 +292,8 @@ def _torch_inputs(torch, pair, seed):
 
 
 @pytest.mark.oracle
-def test_equals_geomfum_forward_functional_map(pair, monkeypatch):
-    torch, ffm = _torch_geomfum(monkeypatch)
+def test_equals_geomfum_forward_functional_map(pair, geomfum_pytorch):
+    torch, ffm = _torch_geomfum()
     F, G, tF, tG, ev_x, ev_y, trans_x, trans_y = _torch_inputs(torch, pair, 20)
 
     def mesh(evals, trans):  # geomfum's TriangleMesh as its layer uses it: basis.vals and basis.project (D, n)
@@ -342,8 +342,8 @@ def test_equals_diffusionnet_and_ulrssm_layers(pair, monkeypatch):
 
 
 @pytest.mark.oracle
-def test_losses_equal_geomfum(pair, monkeypatch):
-    torch, _ = _torch_geomfum(monkeypatch)
+def test_losses_equal_geomfum(pair, geomfum_pytorch):
+    torch, _ = _torch_geomfum()
     losses = pytest.importorskip("geomfum.learning.losses", reason="needs the oracle extra (make oracle)")
     rng = np.random.default_rng(1)
     C12, C21 = rng.normal(size=(K, K)), rng.normal(size=(K, K))

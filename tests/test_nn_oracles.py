@@ -51,7 +51,7 @@ def lion64(lion):
     return lion, diffusion_operators(lion, k=128, dtype=jnp.float64)
 
 
-def test_mesh_operators_equal_reference(lion64):
+def test_mesh_operators_equal_reference(lion64, geomfum_numpy):
     pp3d = pytest.importorskip("potpourri3d", reason="needs the oracle extra (make oracle)")
     from geomfum.shape import TriangleMesh
 
@@ -72,7 +72,7 @@ def test_mesh_operators_equal_reference(lion64):
     np.testing.assert_allclose(gy, gy_ref, rtol=0, atol=1e-8 * np.abs(gy_ref).max())
 
 
-def test_geomfum_gradient_uses_one_edge_direction(lion64):
+def test_geomfum_gradient_uses_one_edge_direction(lion64, geomfum_numpy):
     """geomfum 1.0.0's ``TriangleMesh.gradient`` fits each vertex's gradient to its higher-numbered neighbours only
     (``edges[:, 1] > edges[:, 0]``): vertices without such neighbours get a zero gradient. Ours has none."""
     from geomfum.shape import TriangleMesh
@@ -85,7 +85,7 @@ def test_geomfum_gradient_uses_one_edge_direction(lion64):
     assert np.all(np.abs(gx).sum(1) + np.abs(gy).sum(1) > 0)
 
 
-def test_point_cloud_operators_equal_reference(lion):
+def test_point_cloud_operators_equal_reference(lion, geomfum_numpy):
     pytest.importorskip("geomfum", reason="needs the oracle extra (make oracle)")
     sklearn_neighbors = pytest.importorskip("sklearn.neighbors", reason="needs scikit-learn (diffusion-net's kNN)")
     from geomfum.shape.shape_utils import compute_tangent_frames
@@ -170,7 +170,7 @@ def lion32(lion):
 
 @pytest.mark.parametrize("variant", ["ulrssm", "original"])
 @pytest.mark.parametrize("inputs", ["hks", "xyz"])
-def test_forward_equals_geomfum(lion32, variant, inputs):
+def test_forward_equals_geomfum(lion32, variant, inputs, geomfum_numpy):
     torch = pytest.importorskip("torch", reason="needs the oracle extra (make oracle)")
     import geomfum.wrap.diffusionnet as gdn
 
@@ -209,7 +209,7 @@ def test_forward_equals_geomfum(lion32, variant, inputs):
     assert err < 1e-5, err
 
 
-def test_geomfum_global_mean_sums_over_channels():
+def test_geomfum_global_mean_sums_over_channels(geomfum_numpy):
     """geomfum 1.0.0's ``output_at="global_mean"`` sums ``x * mass`` over the channel axis (``dim=-1``), giving one
     value per vertex instead of a mass-weighted mean per channel; ours is the mean over the vertices."""
     torch = pytest.importorskip("torch", reason="needs the oracle extra (make oracle)")
