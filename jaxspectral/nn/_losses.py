@@ -160,12 +160,16 @@ def coupling_loss(
     :func:`soft_correspondence` (Cao et al. 2023, ``models/fmnet_model.py``; geomfum's
     ``FmapDescriptorsSupervisionLoss``)."""
     k = C_xy.shape[1]
-    P_yx = soft_correspondence(feat_x, feat_y, basis_x.mass, temperature)
-    out = jnp.sum((C_xy - project_features(P_yx @ basis_x.evecs[:, :k], basis_y, C_xy.shape[0])) ** 2)
     if C_yx is None:
-        return out
-    P_xy = soft_correspondence(feat_y, feat_x, basis_y.mass, temperature)
-    return out + jnp.sum((C_yx - project_features(P_xy @ basis_y.evecs[:, : C_yx.shape[1]], basis_x, k)) ** 2)
+        P_yx = soft_correspondence(feat_x, feat_y, basis_x.mass, temperature)
+        return jnp.sum((C_xy - project_features(P_yx @ basis_x.evecs[:, :k], basis_y, C_xy.shape[0])) ** 2)
+    # both directions from one similarity matrix (n_y, n_x): P_yx normalises its rows, P_xy = its column softmax^T
+    # (the same values as two soft_correspondence calls, at half the GEMMs forward and backward)
+    logits = _l2_normalize(feat_y) @ _l2_normalize(feat_x).T / temperature
+    P_yx = jax.nn.softmax(logits, axis=1, where=(basis_x.mass > 0)[None, :])
+    P_xy_t = jax.nn.softmax(logits, axis=0, where=(basis_y.mass > 0)[:, None])  # (n_y, n_x) = P_xy^T
+    out = jnp.sum((C_xy - project_features(P_yx @ basis_x.evecs[:, :k], basis_y, C_xy.shape[0])) ** 2)
+    return out + jnp.sum((C_yx - project_features(P_xy_t.T @ basis_y.evecs[:, : C_yx.shape[1]], basis_x, k)) ** 2)
 
 
 def ground_truth_fmap(
