@@ -198,7 +198,8 @@ against 244.4 for `js.match` without landmarks (itself mirrored: 19.9 with 5 lan
 pair, which has no symmetry, a few steps suffice (12.8 against 157.7). ULRSSM adapts weights **trained** on a
 dataset (FAUST/SCAPE) for 12-25 steps; from scratch on one pair of a symmetric animal the unsupervised loss
 is not enough. One training step on cat + lion (width 128, 4 blocks, 128 eigenpairs, a 30 x 30 map) takes
-0.28x the time of geomfum's torch model on the same machine (`bench_nn.py --timing`). The same functions train
+0.48x the time of geomfum's torch model on the same machine, nothing else running (1.43 s against 2.99 s,
+`bench_nn.py --timing`). The same functions train
 on real collections (`jaxspectral.nn` datasets and cached operators):
 `fit(net, pairs, epochs=..., checkpoint=path)`."""),
 ]
