@@ -2,8 +2,9 @@
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
-# two test processes (pytest-xdist, in the test extras): the suite takes ~7 min on 2 cores
-PYTEST_ARGS ?= -n 2
+# two test processes (pytest-xdist, in the test extras; work stealing balances the long tests): the suite takes
+# ~11-12 min on 2 cores
+PYTEST_ARGS ?= -n 2 --dist worksteal
 
 .PHONY: demo test lint bench venv clean oracle docs docs-check
 

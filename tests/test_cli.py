@@ -203,6 +203,7 @@ def test_match_bad_inputs(pair_files, capsys, tmp_path):
     fails([a, b, "--k-descr", "200"], "200 eigenpairs needed (max of -k, --k-final, --k-descr) but A has only 162")
 
 
+@pytest.mark.slow  # the cat -> lion reference setting runs in tests/test_fmaps.py; the CLI on small shapes here
 def test_match_cat_lion_five_landmarks(shared_data, tmp_path, capsys):
     """The reference setting of ../shared/README.md from the command line: cat -> lion, first 5 landmarks."""
     root = shared_data / "pyfm"

@@ -44,7 +44,8 @@ def test_small_mesh_all_methods(method, mass):
     assert np.all(np.diff(np.asarray(w)) >= -1e-12)
 
 
-@pytest.mark.parametrize("method", ["shift_invert", "lobpcg"])
+# LOBPCG on the cat against SciPy is also tests/test_lobpcg.py::test_cat_k100_vs_scipy: slow here
+@pytest.mark.parametrize("method", ["shift_invert", pytest.param("lobpcg", marks=pytest.mark.slow)])
 def test_cat_k100_matches_scipy(cat, method):
     C, M = js.laplacian(cat)
     w, U = js.eigsh(C, M, 100, method=method)

@@ -143,6 +143,7 @@ def test_warm_start_needs_fewer_iterations():
     np.testing.assert_allclose(np.asarray(warm.eigenvalues[1:]), np.asarray(cold.eigenvalues[1:]), rtol=1e-9)
 
 
+@pytest.mark.slow  # warm starts through info.block: test_warm_started_lobpcg_isospectralisation
 def test_eigsh_info_block_is_the_warm_start():
     mesh = js.shapes.icosphere(4)  # 2562 vertices: above the dense limit
     C, M = js.laplacian(mesh)

@@ -69,6 +69,7 @@ def test_isospectralize_bar_on_a_terminal(monkeypatch, capsys):
     assert printed.count("step ") == 4  # steps 0, 4, 8 and the last, above the bar
 
 
+@pytest.mark.slow  # the log (non-terminal) output is checked by test_100_step_isospectralize_in_a_terminal_and_in_a_log
 def test_no_bar_when_not_a_terminal(monkeypatch, capsys):
     mesh, target = _problem()
     monkeypatch.setattr(sys, "stderr", io.StringIO())
