@@ -20,6 +20,7 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import time
 from collections.abc import Callable
 from importlib import metadata
@@ -131,9 +132,26 @@ def _version(dist: str) -> str | None:
         return None
 
 
+def source_revision() -> dict[str, Any]:
+    """The git commit of the checkout the benchmark runs from, and whether tracked files differ from it.
+
+    ``{"commit": None, "dirty": None}`` outside a git checkout (e.g. an installed copy) or without ``git``.
+    """
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                                check=True, timeout=10).stdout.strip()
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                                capture_output=True, text=True, check=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit or None, "dirty": bool(status.strip())}
+
+
 def machine_info() -> dict[str, Any]:
-    """CPU count, platform, Python and library versions, JAX backend and devices, x64 flag."""
+    """CPU count, platform, Python and library versions, JAX backend and devices, x64 flag, source commit."""
     return {
+        "source": source_revision(),
         "cpu_count": os.cpu_count(),
         "affinity_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "platform": platform.platform(),

@@ -23,10 +23,19 @@ iterations, the two interleaved in rounds (``benchmarks/_timing.Suite``) so that
 both alike.
 
 **Accuracy.** Test-time adaptation (:func:`jaxspectral.nn.adapt`) from fresh weights on the pair only (no
-training set, no landmarks): ``--steps`` Adam steps (lr ``--lr``) of the same unsupervised loss, then
+training set, no landmarks): ``--steps`` Adam steps (lr ``--lr``) of ULRSSM's unsupervised loss, then
 :func:`jaxspectral.nn.deep_match` (point map from the layer's map, then ZoomOut 30 -> 50 with mesh 2 oversampled
 1.2x), scored by :func:`jaxspectral.geodesic_error` x 1000 against ``lion2cat``, beside ``jaxspectral.match``
-without landmarks on the same unit-area meshes.
+without landmarks (and with ``--landmarks`` of them, default 5) on the same unit-area meshes. The accuracy network
+is set apart from the timing one (``--inputs``, ``--width``, ``--blocks``, ``--out``; defaults in
+``ACCURACY_DEFAULTS``). ``--inputs xyz`` feeds the vertex positions (centred, divided by ``sqrt(area)``, no
+rotation augmentation): extrinsic inputs, which break the cat's and lion's left/right symmetry that intrinsic
+descriptors (WKS) cannot, *because the two scans are pre-aligned* (same axes; checked: the true matches' coordinates
+correlate 0.95 / 1.00 / 0.99 along x / y / z). With xyz inputs the run also scores what the positions give with no
+network at all (nearest neighbours between the two vertex sets, then the same ZoomOut), so that the network's part
+can be told from the alignment's. ``--k-start`` (default 10) also scores ZoomOut started from the point map projected
+on that many functions (``deep_match(..., k_start=...)``) instead of from the layer's 30 x 30 map. ``--quick`` uses
+WKS (its second sphere is rotated).
 
 Results: ``benchmarks/results/nn.json`` (``nn_timing.json`` / ``nn_accuracy.json`` for one part, ``nn_quick*.json``
 with ``--quick``).
@@ -52,6 +61,7 @@ import numpy as np  # noqa: E402
 from _timing import Suite, ms, write_results  # noqa: E402
 
 import jaxspectral as js  # noqa: E402
+from jaxspectral._sparse import SparsityPattern  # noqa: E402
 from jaxspectral.nn import (  # noqa: E402
     DiffusionNet,
     FmapLayer,
@@ -62,7 +72,10 @@ from jaxspectral.nn import (  # noqa: E402
     make_optimizer,
     train_step,
     wks_features,
+    xyz_features,
 )
+
+INPUTS = ("xyz", "xyz+wks", "wks")
 
 
 def _unit_area(mesh):
@@ -89,9 +102,35 @@ def load_pair(quick: bool):
     return _unit_area(js.datasets.cat()), _unit_area(js.datasets.lion()), js.datasets.lion2cat()
 
 
-def samples(m1, m2, k_eig: int, n_wks: int):
-    ops1, ops2 = diffusion_operators(m1, k_eig), diffusion_operators(m2, k_eig)
-    return Sample(wks_features(ops1, n_wks), ops1), Sample(wks_features(ops2, n_wks), ops2)
+def operators(m1, m2, k_eig: int):
+    return diffusion_operators(m1, k_eig), diffusion_operators(m2, k_eig)
+
+
+def input_features(mesh, ops, inputs: str, n_wks: int):
+    """The network's inputs: ``"wks"`` (``n_wks`` WKS, intrinsic), ``"xyz"`` (the vertices centred and divided by
+    ``sqrt(area)``, no rotation: extrinsic, so they tell left from right only on pre-aligned shapes) or
+    ``"xyz+wks"`` (both, concatenated); float32."""
+    if inputs not in INPUTS:
+        raise ValueError(f"inputs must be one of {INPUTS}; got {inputs!r}")
+    parts = []
+    if "xyz" in inputs:
+        parts.append(xyz_features(jnp.asarray(mesh.vertices, jnp.float32), area=mesh.total_area))
+    if "wks" in inputs:
+        parts.append(wks_features(ops, n_wks))
+    return jnp.concatenate(parts, axis=1).astype(jnp.float32)
+
+
+def samples(m1, m2, ops, inputs: str, n_wks: int):
+    return tuple(Sample(input_features(m, o, inputs, n_wks), o) for m, o in zip((m1, m2), ops, strict=True))
+
+
+def zoomout_from_p2p(p2p_21, x: Sample, y: Sample, k: int, k_final: int = 50, oversample: float = 1.2):
+    """ZoomOut k -> ``k_final`` from a point map, as :func:`jaxspectral.nn.deep_match` refines (mesh 2
+    oversampled)."""
+    mass2 = js.SymmetricSparse(SparsityPattern.diagonal(y.ops.n_vertices), y.ops.mass, jnp.zeros(0, y.ops.dtype))
+    C = js.p2p_to_fmap(jnp.asarray(p2p_21), x.ops.evecs[:, :k], y.ops.evecs[:, :k], mass2)
+    return js.zoomout(C, x.ops.evecs, y.ops.evecs, mass2, k_end=k_final, oversample=oversample,
+                      nn_dtype=jnp.float32)[1]
 
 
 # -- timing ------------------------------------------------------------------------------------------------------
@@ -191,8 +230,8 @@ def timing(x: Sample, y: Sample, *, width: int, n_blocks: int, out: int, k: int,
 # -- accuracy ----------------------------------------------------------------------------------------------------
 
 
-def accuracy(m1, m2, gt, x: Sample, y: Sample, *, width: int, n_blocks: int, out: int, k: int, steps: int, lr: float,
-             seed: int) -> dict:
+def accuracy(m1, m2, gt, ops, *, inputs: str, n_wks: int, width: int, n_blocks: int, out: int, k: int, steps: int,
+             lr: float, seed: int, landmarks: int = 0, k_start: int | None = None) -> dict:
     # js.geodesic_error's metric with the distances from the true matches computed once (heat method on mesh 1)
     uniq, inv = np.unique(gt, return_inverse=True)
     dist = np.asarray(js.geodesic_distances(m1, uniq)) / np.sqrt(float(m1.total_area))
@@ -200,22 +239,50 @@ def accuracy(m1, m2, gt, x: Sample, y: Sample, *, width: int, n_blocks: int, out
     def geodesic_error(p2p):
         return float(dist[inv, np.asarray(p2p)].mean())
 
+    seconds: dict[str, float] = {}
     t0 = time.perf_counter()
     ref = js.match(m1, m2)
-    t_match = time.perf_counter() - t0
+    seconds["match"] = time.perf_counter() - t0
     err = {"match_fitted": geodesic_error(ref.p2p_fit), "match_zoomout": geodesic_error(ref.p2p_21)}
+    if landmarks:
+        lm = js.datasets.cat_lion_landmarks(landmarks)
+        ref_lm = js.match(m1, m2, landmarks=lm)
+        err.update(match_landmarks_fitted=geodesic_error(ref_lm.p2p_fit),
+                   match_landmarks_zoomout=geodesic_error(ref_lm.p2p_21))
+    x, y = samples(m1, m2, ops, inputs, n_wks)
+    if "xyz" in inputs:  # what the positions give without any network: nearest neighbours, then the same ZoomOut
+        t0 = time.perf_counter()
+        p2p = js.nearest_neighbors(x.inputs[:, :3], y.inputs[:, :3])
+        err["xyz_nn_fitted"] = geodesic_error(p2p)
+        err["xyz_nn_zoomout"] = geodesic_error(zoomout_from_p2p(p2p, x, y, k))
+        if k_start:
+            err[f"xyz_nn_zoomout_from_{k_start}"] = geodesic_error(zoomout_from_p2p(p2p, x, y, k_start))
+        seconds["xyz_nn"] = time.perf_counter() - t0
     net = DiffusionNet(x.inputs.shape[1], out, width=width, n_blocks=n_blocks, dropout=False,
                        gradient_features="ulrssm", key=jax.random.PRNGKey(seed))
     layer = FmapLayer.ulrssm(k=k)
     t0 = time.perf_counter()
     adapted, losses = adapt(net, x, y, steps=steps, key=jax.random.PRNGKey(seed + 1), learning_rate=lr, layer=layer)
-    t_adapt = time.perf_counter() - t0
+    seconds["adapt"] = time.perf_counter() - t0
     for name, model in (("fresh", net), ("adapted", adapted)):
+        t0 = time.perf_counter()
         res = deep_match(model, x, y, layer=layer, k_final=50)
+        seconds[f"deep_match_{name}"] = time.perf_counter() - t0
         err[f"{name}_fitted"] = geodesic_error(res.p2p_fit)
         err[f"{name}_zoomout"] = geodesic_error(res.p2p_21)
+        if k_start:
+            t0 = time.perf_counter()
+            res = deep_match(model, x, y, layer=layer, k_final=50, k_start=k_start)
+            seconds[f"deep_match_{name}_from_{k_start}"] = time.perf_counter() - t0
+            err[f"{name}_zoomout_from_{k_start}"] = geodesic_error(res.p2p_21)
     return {"errors_x1000": {key: 1000 * val for key, val in err.items()}, "losses": [float(v) for v in losses],
-            "seconds": {"match": t_match, "adapt": t_adapt}, "steps": steps, "learning_rate": lr, "seed": seed}
+            "seconds": seconds, "steps": steps, "learning_rate": lr, "seed": seed, "inputs": inputs,
+            "network": {"width": width, "n_blocks": n_blocks, "out_channels": out, "in_channels": x.inputs.shape[1]},
+            "landmarks": landmarks, "k_start": k_start}
+
+
+#: the accuracy run's defaults on cat -> lion (measured in benchmarks/RESULTS.md); quick: WKS (its pair is rotated)
+ACCURACY_DEFAULTS = {"inputs": "xyz", "width": 128, "n_blocks": 4, "out": 256, "steps": 10, "lr": 1e-3, "k_start": 10}
 
 
 def main(argv=None) -> None:
@@ -223,8 +290,23 @@ def main(argv=None) -> None:
     ap.add_argument("--quick", action="store_true", help="bumpy spheres and a tiny network")
     ap.add_argument("--timing", action="store_true", help="the training iteration only")
     ap.add_argument("--accuracy", action="store_true", help="the test-time adaptation run only")
-    ap.add_argument("--steps", type=int, default=None, help="adaptation steps (default 40; quick 5)")
-    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--steps", type=int, default=None,
+                    help=f"adaptation steps (default {ACCURACY_DEFAULTS['steps']}; quick 5)")
+    ap.add_argument("--lr", type=float, default=None,
+                    help=f"adaptation learning rate (default {ACCURACY_DEFAULTS['lr']})")
+    ap.add_argument("--inputs", choices=INPUTS, default=None,
+                    help=f"accuracy run's network inputs (default {ACCURACY_DEFAULTS['inputs']}; quick wks)")
+    ap.add_argument("--width", type=int, default=None,
+                    help=f"accuracy run's network width (default {ACCURACY_DEFAULTS['width']})")
+    ap.add_argument("--blocks", type=int, default=None,
+                    help=f"accuracy run's DiffusionNet blocks (default {ACCURACY_DEFAULTS['n_blocks']})")
+    ap.add_argument("--out", type=int, default=None,
+                    help=f"accuracy run's output features (default {ACCURACY_DEFAULTS['out']})")
+    ap.add_argument("--landmarks", type=int, default=None, help="also match with this many landmarks (default 5; "
+                    "quick 0)")
+    ap.add_argument("--k-start", type=int, default=None,
+                    help=f"also ZoomOut from the point map on this many functions (default "
+                         f"{ACCURACY_DEFAULTS['k_start']}; quick 6; 0: no)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-torch", action="store_true", help="skip geomfum's torch model")
     ap.add_argument("--results-dir", default=None)
@@ -234,7 +316,7 @@ def main(argv=None) -> None:
     width, n_blocks, out, k, k_eig, n_wks = (16, 2, 32, 12, 64, 32) if q else (128, 4, 256, 30, 128, 128)
     m1, m2, gt = load_pair(q)
     t0 = time.perf_counter()
-    x, y = samples(m1, m2, k_eig, n_wks)
+    ops = operators(m1, m2, k_eig)
     payload: dict = {
         "quick": q, "date": "2026-12-18",
         "commit": subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
@@ -245,6 +327,7 @@ def main(argv=None) -> None:
     }
     print(f"shapes {m1.n_vertices} / {m2.n_vertices} vertices; operators {payload['operators_s']:.1f} s")
     if both or args.timing:
+        x, y = samples(m1, m2, ops, "wks", n_wks)
         tim = timing(x, y, width=width, n_blocks=n_blocks, out=out, k=k, rounds=2 if q else 3, repeat=1 if q else 3,
                      torch_peer=not args.no_torch)
         payload["timing"] = tim
@@ -257,15 +340,34 @@ def main(argv=None) -> None:
             print(f"JAX / geomfum per iteration: {tim['ratio_jax_over_geomfum']:.2f}x (torch threads "
                   f"{tim['torch_threads']})")
     if both or args.accuracy:
-        steps = args.steps if args.steps is not None else (5 if q else 40)
-        acc = accuracy(m1, m2, gt, x, y, width=width, n_blocks=n_blocks, out=out, k=k, steps=steps, lr=args.lr,
-                       seed=args.seed)
+        d = ACCURACY_DEFAULTS
+        pick = lambda value, full, quick: value if value is not None else (quick if q else full)  # noqa: E731
+        steps = pick(args.steps, d["steps"], 5)
+        acc = accuracy(m1, m2, gt, ops, inputs=pick(args.inputs, d["inputs"], "wks"), n_wks=n_wks,
+                       width=pick(args.width, d["width"], width), n_blocks=pick(args.blocks, d["n_blocks"], n_blocks),
+                       out=pick(args.out, d["out"], out), k=k, steps=steps, lr=pick(args.lr, d["lr"], 1e-3),
+                       seed=args.seed, landmarks=pick(args.landmarks, 5, 0),
+                       k_start=pick(args.k_start, d["k_start"], 6) or None)
         payload["accuracy"] = acc
         e = acc["errors_x1000"]
         print(f"geodesic error x1000: match (no landmarks) fitted {e['match_fitted']:.1f}, ZoomOut "
-              f"{e['match_zoomout']:.1f}; fresh network {e['fresh_fitted']:.1f} / {e['fresh_zoomout']:.1f}; after "
-              f"{steps} adaptation steps {e['adapted_fitted']:.1f} / {e['adapted_zoomout']:.1f} "
-              f"(loss {acc['losses'][0]:.3f} -> {acc['losses'][-1]:.3f}, {acc['seconds']['adapt']:.1f} s)")
+              f"{e['match_zoomout']:.1f}", end="")
+        if "match_landmarks_zoomout" in e:
+            print(f"; match ({acc['landmarks']} landmarks) {e['match_landmarks_fitted']:.1f} / "
+                  f"{e['match_landmarks_zoomout']:.1f}", end="")
+        ks = acc["k_start"]
+        if "xyz_nn_zoomout" in e:
+            print(f"; xyz nearest neighbours (no network) {e['xyz_nn_fitted']:.1f} / {e['xyz_nn_zoomout']:.1f}"
+                  + (f" / from {ks}: {e[f'xyz_nn_zoomout_from_{ks}']:.1f}" if ks else ""), end="")
+        net = acc["network"]
+        print(f"\n  {acc['inputs']} inputs, width {net['width']}, {net['n_blocks']} blocks, {net['out_channels']} "
+              f"outputs: fresh network {e['fresh_fitted']:.1f} / {e['fresh_zoomout']:.1f}; after {steps} adaptation "
+              f"steps (lr {acc['learning_rate']:g}) {e['adapted_fitted']:.1f} / {e['adapted_zoomout']:.1f} (loss "
+              f"{acc['losses'][0]:.3f} -> {acc['losses'][-1]:.3f}, adaptation {acc['seconds']['adapt']:.1f} s, "
+              f"deep_match {acc['seconds']['deep_match_adapted']:.1f} s)")
+        if ks:
+            print(f"  ZoomOut from the point map on {ks} functions: fresh {e[f'fresh_zoomout_from_{ks}']:.1f}, "
+                  f"adapted {e[f'adapted_zoomout_from_{ks}']:.1f}")
     name = "nn" + ("_quick" if q else "") + ("" if both else "_timing" if args.timing else "_accuracy")
     path = write_results(name, payload, args.results_dir)
     print(f"wrote {path}")

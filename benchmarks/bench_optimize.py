@@ -5,8 +5,10 @@ Usage::
 
     python benchmarks/bench_optimize.py            # 1k and 4k (baseline too), 16k ours only; 100 steps
     python benchmarks/bench_optimize.py --quick    # 1k only, 10 steps (built-in shapes without ../shared)
-    python benchmarks/bench_optimize.py --health   # mesh health: plain Adam, Adam + stronger regularisers and
-                                                   # large steps, shift-invert, 1k / 4k / 16k (--quick: 1k, 10 steps)
+    python benchmarks/bench_optimize.py --health   # mesh health: plain Adam, Adam + stronger regularisers (and
+                                                   # flip rejection), large steps (and lambda continuation),
+                                                   # shift-invert, 1k / 4k / 16k (--quick: 1k, 10 steps)
+    python benchmarks/bench_optimize.py --health --levels 1,2 --variants "preset,reject"   # a subset
 
 float64. The baseline is the way of Cosmo et al.: the Laplacian as a dense matrix, full ``jnp.linalg.eigh`` of
 ``M^{-1/2} C M^{-1/2}`` differentiated by autodiff, with the same objective, regularisers, Adam and steps
@@ -46,13 +48,29 @@ from jaxspectral import _optimize as jo  # noqa: E402
 
 K = 20
 EXTRA: dict = {}  # extra isospectralize options from the command line (--reject-flips)
-#: --health: label -> isospectralize options (``lr_rel``: learning rate in mean edge lengths)
+
+
+def _geometric_lambda(start: float, end: float, levels: int, every: int):
+    """Lambda continuation: ``levels`` values from ``start`` down to ``end`` (geometric), each for ``every`` steps
+    (a step function: one factorisation per value)."""
+    return lambda i: start * (end / start) ** (min(i // every, levels - 1) / (levels - 1))
+
+
+#: --health: label -> isospectralize options. ``optimizer``: ``"adam"`` (optax.adam at the preset's learning rate,
+#: 0.04 mean edge lengths) or a callable ``lr0 -> optax transformation`` of that learning rate ``lr0``
 HEALTH_VARIANTS: dict[str, dict] = {
     "adam (preset)": {},
     "adam + quality barrier": {"quality_fraction": 0.8, "weights": jo.IsoWeights(quality=1.0)},
+    "adam + quality barrier + reject flips": {"quality_fraction": 0.8, "weights": jo.IsoWeights(quality=1.0),
+                                              "reject_flips": True},
+    "adam + quality barrier 1.0 + reject flips": {"quality_fraction": 1.0, "weights": jo.IsoWeights(quality=1.0),
+                                                  "reject_flips": True},
     "large steps (uniform Adam)": {"parameterization": "large_steps", "large_steps_lambda": 10.0},
     "large steps (Adam, lambda 0.2)": {"parameterization": "large_steps", "large_steps_lambda": 0.2,
                                        "optimizer": "adam"},
+    "large steps, uniform Adam x30, lambda 10 -> 0.5": {
+        "parameterization": "large_steps", "large_steps_lambda": _geometric_lambda(10.0, 0.5, 5, 20),
+        "optimizer": lambda lr0: js.uniform_adam(30 * lr0)},
 }
 
 
@@ -93,10 +111,13 @@ def _mean_edge(mesh) -> float:
 
 def run_one(mesh, target, steps, label, **kw):
     kw = {**EXTRA, **kw}
-    if kw.get("optimizer") == "adam":  # Adam at the preset's learning rate (0.04 mean edge lengths)
+    lr0 = 0.04 * _mean_edge(mesh)  # the preset's learning rate
+    if kw.get("optimizer") == "adam":
         import optax
 
-        kw["optimizer"] = optax.adam(0.04 * _mean_edge(mesh))
+        kw["optimizer"] = optax.adam(lr0)
+    elif callable(kw.get("optimizer")) and not hasattr(kw["optimizer"], "update"):
+        kw["optimizer"] = kw["optimizer"](lr0)
     t0 = time.perf_counter()
     res = jo.isospectralize(mesh, target, K, steps, **kw)
     total = time.perf_counter() - t0
@@ -113,12 +134,13 @@ def run_one(mesh, target, steps, label, **kw):
         "min_quality_hist": float(min(h.mesh_quality["min_quality"].min(), q["min_quality"])),
         "n_flipped_hist": int(max(h.mesh_quality["n_flipped"].max(), q["n_flipped"])),
         "initial_min_quality": float(h.mesh_quality["min_quality"][0]),
+        "n_rejected": int(np.sum(h.metrics.get("rejected", 0))),
     }
-    print(f"  {label:<26} n={row['n']:6d} steps={row['steps']:4d} step={ms(row['step_median_s']):>8} ms "
+    print(f"  {label:<48} n={row['n']:6d} steps={row['steps']:4d} step={ms(row['step_median_s']):>8} ms "
           f"first={row['first_step_s']:.1f} s err {row['initial_error']:.4f} -> {row['final_error']:.4f} "
           f"flipped={q['n_flipped']} degenerate={q['n_degenerate']} min_q={q['min_quality']:.3f} "
           f"(run: min_q {row['min_quality_hist']:.3f}, flipped {row['n_flipped_hist']}) "
-          f"it={row['solver_iterations_mean']}", flush=True)
+          f"it={row['solver_iterations_mean']} rejected={row['n_rejected']}", flush=True)
     return row
 
 
@@ -130,6 +152,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--full", action="store_true", help="also shift-invert at 16k")
     ap.add_argument("--reject-flips", action="store_true", help="optimize_shape's flip safeguard on")
     ap.add_argument("--health", action="store_true", help="only the mesh-health comparison (HEALTH_VARIANTS)")
+    ap.add_argument("--variants", default=None,
+                    help="--health: comma-separated substrings; only the HEALTH_VARIANTS whose label contains one")
+    ap.add_argument("--levels", default=None, help="subdivision levels, comma-separated (default 0,1,2; 0: 1k)")
     ap.add_argument("--name", default=None, help="results file name (default optimize / optimize_quick)")
     ap.add_argument("--results-dir", default=None)
     args = ap.parse_args(argv)
@@ -138,6 +163,8 @@ def main(argv: list[str] | None = None) -> dict:
     steps = args.steps or (10 if args.quick else 100)
     v, f, vt, name = load_pair(args.quick)
     levels = (0,) if args.quick else (0, 1, 2)
+    if args.levels:
+        levels = tuple(int(x) for x in args.levels.split(","))
     print(f"{name}, k = {K}, {steps} steps")
     if args.health:
         return health(args, v, f, vt, name, steps, levels)
@@ -184,6 +211,17 @@ def main(argv: list[str] | None = None) -> dict:
     return payload
 
 
+def _commit() -> str:
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
 def health(args, v, f, vt, name, steps, levels) -> dict:
     rows = []
     for lvl in levels:
@@ -191,8 +229,10 @@ def health(args, v, f, vt, name, steps, levels) -> dict:
         mesh, tmesh = js.Mesh(vs, fs), js.Mesh(vts, fs)
         target = np.asarray(js.spectrum(tmesh, K + 1, method="shift_invert")[0])
         for label, kw in HEALTH_VARIANTS.items():
+            if args.variants and not any(p in label for p in args.variants.split(",")):
+                continue
             rows.append(run_one(mesh, target, steps, label, method="shift_invert", **kw))
-    payload = {"quick": args.quick, "problem": name, "k": K, "steps": steps, "health": rows}
+    payload = {"quick": args.quick, "problem": name, "k": K, "steps": steps, "health": rows, "commit": _commit()}
     path = write_results(args.name or ("optimize_health_quick" if args.quick else "optimize_health"), payload,
                          args.results_dir)
     print(f"wrote {path}")

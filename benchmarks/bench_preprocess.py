@@ -23,7 +23,9 @@ The entries of every engine are checked to be identical (bit for bit) to the ser
 ``steady(process_1) / steady(process_2)`` (target >= 1.7 on a machine with two free cores). Besides wall time,
 the CPU seconds of the processes doing the work (from ``/proc``: pool workers, Dask workers, or this process) give
 ``cpu_per_shape_s`` and ``cores_busy`` (CPU / wall): on a shared machine ``cores_busy`` well below the worker
-count means the workers waited for a core, not for each other. Results go to
+count means the workers waited for a core, not for each other. ``parent_cpu_s``: the CPU seconds of this process
+during a pool or Dask run (submission, the hit check, collecting results), the work that competes with the workers
+for the cores; it does not depend on the load as wall times do. Results go to
 ``benchmarks/results/preprocess.json`` (``preprocess_quick.json`` with ``--quick``).
 """
 
@@ -124,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     count, k = (4, 16) if quick else (20, 128)
     rounds = args.rounds or (1 if quick else 2)
     label, mesh = base_mesh(quick)
+    load_start = os.getloadavg()
     tmp = Path(tempfile.mkdtemp(prefix="bench_preprocess_"))
     try:
         data = write_copies(mesh, tmp / "data", count, seed=0)
@@ -164,31 +167,38 @@ def main(argv: list[str] | None = None) -> int:
             for name, kw in ctx.items():
                 cache = tmp / f"cache_{name}_{r}"
                 pids = engine_pids(kw)
-                c0, t0 = process_cpu(pids), time.perf_counter()
+                me = [] if name == "serial" else [os.getpid()]
+                c0, p0, t0 = process_cpu(pids), process_cpu(me), time.perf_counter()
                 paths = preprocess(data, cache, k=k, progress=False, **kw)
                 dt = time.perf_counter() - t0
-                cpu = process_cpu(pids) - c0
+                cpu, parent = process_cpu(pids) - c0, process_cpu(me) - p0
                 engines[name]["steady_s"].append(dt)
                 engines[name].setdefault("worker_cpu_s", []).append(cpu)
+                engines[name].setdefault("parent_cpu_s", []).append(parent)
                 got = leaves(paths)
                 if reference is None:
                     reference = got
                 engines[name]["identical"] = engines[name].get("identical", True) and identical(got, reference)
                 shutil.rmtree(cache)
                 print(f"  round {r}: {name:10s} {dt:7.2f} s ({count / dt:5.2f} shapes/s), worker CPU {cpu:6.2f} s "
-                      f"({cpu / dt:4.2f} cores busy)", flush=True)
+                      f"({cpu / dt:4.2f} cores busy), parent CPU {parent:5.2f} s", flush=True)
         for e in engines.values():
             e["median_s"] = statistics.median(e["steady_s"])
             e["cpu_per_shape_s"] = statistics.median(e["worker_cpu_s"]) / count
             e["cores_busy"] = statistics.median(c / t for c, t in zip(e["worker_cpu_s"], e["steady_s"], strict=True))
+            e["parent_cpu_median_s"] = statistics.median(e["parent_cpu_s"])
         base = engines["process_1"]["median_s"]
         speedup = {name: base / e["median_s"] for name, e in engines.items()}
         print(f"# steady state, {count} meshes (median of {rounds}):")
         for name, e in engines.items():
             print(f"  {name:10s} {e['median_s']:7.2f} s   {speedup[name]:5.2f}x process_1   startup "
                   f"{e['startup_s']:6.2f} s   CPU/shape {e['cpu_per_shape_s']:5.2f} s   cores busy "
-                  f"{e['cores_busy']:4.2f}   identical entries: {e['identical']}")
+                  f"{e['cores_busy']:4.2f}   parent CPU {e['parent_cpu_median_s']:5.2f} s   identical entries: "
+                  f"{e['identical']}")
         print(f"# process_2 / process_1 speed-up: {speedup['process_2']:.2f}x (target >= 1.7)")
+        load_end = os.getloadavg()
+        print(f"# load average (1 min) {load_start[0]:.2f} at the start, {load_end[0]:.2f} at the end "
+              f"({os.cpu_count()} cores): well above 0 means other jobs shared the cores", flush=True)
         for kw in ctx.values():
             if "executor" in kw:
                 kw["executor"].shutdown()
@@ -205,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     path = write_results("preprocess_quick" if quick else "preprocess", {
         "quick": quick, "commit": commit, "mesh": label, "n_vertices": mesh.n_vertices, "n_meshes": count, "k": k,
         "rounds": rounds, "engines": engines, "speedup_vs_process_1": speedup,
+        "load_average": {"start": list(load_start), "end": list(load_end)},
     }, args.results_dir)
     print(f"# wrote {path}")
     return 0

@@ -1,7 +1,8 @@
 """MkDocs hooks of the documentation site (``mkdocs.yml``: ``hooks:``).
 
 - the notebooks of ``notebooks/`` become pages where they are (executed by mkdocs-jupyter in that folder, in quick
-  mode unless ``JAXSPECTRAL_NB_QUICK`` is set otherwise), so nothing is copied into ``docs/``;
+  mode unless ``JAXSPECTRAL_NB_QUICK`` is set otherwise), so nothing is copied into ``docs/``; those of the folder
+  ``JAXSPECTRAL_DOCS_EXECUTED`` names, if set, were executed already and render as they are, in their place;
 - ``cli.md`` is generated from the argument parser of the ``jaxspectral`` command
   (:func:`jaxspectral._cli.build_parser`);
 - ``benchmarks.md`` is ``benchmarks/RESULTS.md``, each section's ratio table drawn as a bar chart;
@@ -42,16 +43,33 @@ def on_config(config):
     # JAXSPECTRAL_DOCS_EXECUTE=a,b executes only notebooks a.ipynb and b.ipynb (the others render without outputs):
     # tests/test_docs.py checks the rendering of one executed notebook, tests/test_notebooks.py executes them all, so
     # the test build does not execute every notebook a second time. `make docs` executes all of them.
+    # JAXSPECTRAL_DOCS_EXECUTED=dir: the notebooks in dir (a folder named notebooks) were executed already (by
+    # tests/test_docs.py, which asserts their headline figures on the way) and render as they are, in place of those
+    # of notebooks/; they are not executed a second time.
     only = os.environ.get("JAXSPECTRAL_DOCS_EXECUTE", "").strip()
+    ignore = [f"*/notebooks/{p.name}" for p in _executed_notebooks()]
     if only:
         keep = {name.strip() for name in only.split(",") if name.strip()}
         notebooks = sorted((Path(config["docs_dir"]).parent / "notebooks").glob("*.ipynb"))
-        others = [f"*/notebooks/{p.name}" for p in notebooks if p.stem not in keep]
-        config["plugins"]["mkdocs-jupyter"].config["execute_ignore"] = others
+        ignore += [f"*/notebooks/{p.name}" for p in notebooks if p.stem not in keep]
+    if ignore:
+        config["plugins"]["mkdocs-jupyter"].config["execute_ignore"] = sorted(set(ignore))
     os.environ.setdefault("JAXSPECTRAL_NB_QUICK", "1")
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     os.environ.setdefault("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     return config
+
+
+def _executed_notebooks() -> list[Path]:
+    """The already executed notebooks of ``JAXSPECTRAL_DOCS_EXECUTED`` (a folder named ``notebooks``), if set."""
+    given = os.environ.get("JAXSPECTRAL_DOCS_EXECUTED", "").strip()
+    if not given:
+        return []
+    folder = Path(given)
+    if folder.name != "notebooks" or not folder.is_dir():
+        raise ValueError(f"JAXSPECTRAL_DOCS_EXECUTED={given!r} must name a folder called 'notebooks' (the notebook "
+                         "pages keep their notebooks/<name>/ address)")
+    return sorted(folder.glob("*.ipynb"))
 
 
 # -- generated pages -------------------------------------------------------------------------------------------------
@@ -220,8 +238,10 @@ def _map_directions_figure() -> bytes:
 
 @event_priority(100)  # before mkdocs-jupyter wraps the notebook files
 def on_files(files: Files, config) -> Files:
+    executed = {p.name: p for p in _executed_notebooks()}
     for nb in sorted((ROOT / "notebooks").glob("*.ipynb")):
-        files.append(File(f"notebooks/{nb.name}", str(ROOT), config["site_dir"], config["use_directory_urls"]))
+        root = executed[nb.name].parents[1] if nb.name in executed else ROOT
+        files.append(File(f"notebooks/{nb.name}", str(root), config["site_dir"], config["use_directory_urls"]))
     files.append(File.generated(config, "cli.md", content=_cli_markdown()))
     files.append(File.generated(config, "conventions/map-directions.svg", content=_map_directions_figure()))
     files.append(File.generated(config, "benchmarks.md", content=_benchmarks(config, files)))

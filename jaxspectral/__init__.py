@@ -45,6 +45,8 @@ from ._eigvjp import GradientWarning as GradientWarning
 from ._eigvjp import attach_vjp as attach_vjp
 from ._errors import MeshError as MeshError
 from ._errors import MeshWarning as MeshWarning
+from ._flips import FlipResult as FlipResult
+from ._flips import improve_triangulation as improve_triangulation
 from ._fmaps import FmapData as FmapData
 from ._fmaps import bijectivity as bijectivity
 from ._fmaps import descriptor_operators as descriptor_operators

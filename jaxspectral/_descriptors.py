@@ -433,9 +433,17 @@ def _diffusion_d2(evals, evecs, t, sources):
     return jnp.sum((emb[sources][:, None, :] - emb[None, :, :]) ** 2, axis=-1)
 
 
+def _off_source(d2, sources):
+    """Where the distance is positive and the vertex is not the source itself: ``d2(s, s)`` is zero in exact
+    arithmetic, but a compiled program may gather ``emb[s]`` and round it differently from the row it subtracts,
+    leaving ~1e-17 there, whose ``1 / sqrt`` would swamp the gradient."""
+    same = sources[:, None] == jnp.arange(d2.shape[1])[None, :]
+    return (d2 > 0) & ~same
+
+
 def _diffusion_distance_value(evals, evecs, t, sources):
     d2 = _diffusion_d2(evals, evecs, t, sources)
-    pos = d2 > 0
+    pos = _off_source(d2, sources)
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, d2, 1.0)), 0.0)
 
 
@@ -443,7 +451,7 @@ def _diffusion_distance_coupling(evals, evecs, y_bar, t, sources):
     """``d2(s, x) = K(s, s) + K(x, x) - 2 K(s, x)`` with ``K = sum_i exp(-2 t lambda_i) phi_i phi_i^T``."""
     _, dc = _elementwise_derivative(_heat_coefs, evals, 2.0 * t)
     d2 = _diffusion_d2(evals, evecs, t, sources)
-    pos = d2 > 0
+    pos = _off_source(d2, sources)
     g = jnp.where(pos, y_bar / (2.0 * jnp.sqrt(jnp.where(pos, d2, 1.0))), 0.0)  # d loss / d d2, (p, n)
     A = evecs[sources]
     cross = A.T @ (g @ evecs)

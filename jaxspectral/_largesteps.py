@@ -228,6 +228,10 @@ class DifferentialSystem(eqx.Module):
         another lambda) runs through the same compiled step.
     n : int
         Static size.
+    lambda_ : Array, shape ()
+        ``lambda`` of ``A = I + lambda L`` (NaN for :meth:`from_matrix`), in the matrix dtype; a pytree leaf, not
+        static, so that a lambda continuation (:func:`jaxspectral.optimize_shape` with a schedule) does not
+        recompile.
 
     Notes
     -----
@@ -242,7 +246,7 @@ class DifferentialSystem(eqx.Module):
     matrix: SymmetricSparse
     handle: Int[Array, ""]
     n: int = eqx.field(static=True)
-    lambda_: float = eqx.field(static=True, default=10.0)
+    lambda_: float | Array = 10.0  # a leaf: systems of other lambdas run through the same compiled step
     alpha: float | None = eqx.field(static=True, default=None)
     laplacian_kind: str = eqx.field(static=True, default="uniform")
 
@@ -263,7 +267,8 @@ class DifferentialSystem(eqx.Module):
         if isinstance(matrix.diag, jax.core.Tracer):
             raise TypeError("DifferentialSystem is built on the host: call it outside jit (concrete matrix values)")
         handle = _acquire(matrix)
-        obj = cls(matrix, jnp.asarray(handle, jnp.int32), matrix.shape[0], lambda_, alpha, kind)
+        obj = cls(matrix, jnp.asarray(handle, jnp.int32), matrix.shape[0], jnp.asarray(lambda_, matrix.diag.dtype),
+                  alpha, kind)
         weakref.finalize(obj, _release, handle)
         return obj
 
@@ -272,7 +277,7 @@ class DifferentialSystem(eqx.Module):
         factor is reused when the matrix is unchanged."""
         if self.laplacian_kind == "custom":
             raise ValueError("a system built with from_matrix has no mesh to refresh from; use from_matrix again")
-        return DifferentialSystem.build(mesh, self.lambda_, alpha=self.alpha,
+        return DifferentialSystem.build(mesh, float(self.lambda_), alpha=self.alpha,
                                         laplacian_kind=self.laplacian_kind)  # type: ignore[arg-type]
 
 

@@ -510,8 +510,11 @@ class ShapeOptimizer:
         Optimise the positions, or the differential coordinates ``u = (I + lambda L) x`` of Nicolet et al. 2021
         (:mod:`jaxspectral._largesteps`): each step is then smoothed by ``(I + lambda L)^{-2}``, which keeps
         triangles well shaped; one host solve per evaluation and per gradient.
-    large_steps_lambda : float
-        ``lambda`` of ``I + lambda L``.
+    large_steps_lambda : float or callable
+        ``lambda`` of ``I + lambda L``, or a schedule ``step -> lambda`` (e.g.
+        ``optax.piecewise_constant_schedule``): the optimiser starts at ``schedule(0)``; :func:`optimize_shape`
+        applies the schedule through :meth:`set_large_steps_lambda` (a step function keeps the number of
+        factorisations small: one per distinct value).
     large_steps_laplacian : {"uniform", "cotangent"}
         ``L``: combinatorial, or largesteps' cotangent Laplacian of the initial mesh.
     method, boundary, mass, vjp, guard, eig_tol, maxiter, free, fixed, laplacian_kind, mollify_factor
@@ -546,7 +549,7 @@ class ShapeOptimizer:
 
     def __init__(self, mesh: Mesh, loss_fn: LossFn, *, k: int | None = None,
                  optimizer: optax.GradientTransformation | None = None, lr: float = 1e-3,
-                 parameterization: str = "vertices", large_steps_lambda: float = 10.0,
+                 parameterization: str = "vertices", large_steps_lambda: float | Callable[[int], Any] = 10.0,
                  large_steps_laplacian: str = "uniform", method: str = "auto", boundary: str = "neumann",
                  mass: str = "lumped", vjp: str = "truncated", guard: int = 10, eig_tol: float | None = None,
                  maxiter: int = 200, free: Any = None, fixed: Any = None, grad_clip: float | None = None,
@@ -592,7 +595,11 @@ class ShapeOptimizer:
         self.n_eig = None if k is None else (k + 1 if self.interior is None else k)
         self.use_lobpcg = method == "lobpcg" and k is not None
         self.parameterization = parameterization
-        self.large_steps = (large_steps_lambda, large_steps_laplacian)
+        self.lambda_schedule = large_steps_lambda if callable(large_steps_lambda) else None
+        lam0 = float(large_steps_lambda(0) if callable(large_steps_lambda) else large_steps_lambda)
+        if not lam0 >= 0.0:
+            raise ValueError(f"large_steps_lambda must be >= 0; got {lam0} (at step 0)")
+        self.large_steps = (lam0, large_steps_laplacian)
         if optimizer is None:
             optimizer = uniform_adam(lr) if parameterization == "large_steps" else optax.adam(lr)
         if grad_clip is not None:
@@ -665,6 +672,37 @@ class ShapeOptimizer:
             self._keep.append(precond)
         return ShapeState(params, self.optimizer.init(params), self.cold_block(), precond, system,
                           jnp.zeros((), jnp.int32), tri)
+
+    def set_large_steps_lambda(self, state: ShapeState, lambda_: float, reset_optimizer: bool = False
+                               ) -> ShapeState:
+        """Host: the same positions under another ``lambda`` of the large-steps matrix ``A = I + lambda L``
+        (lambda continuation): ``u' = A' A^{-1} u``, the system of ``A'`` (factorised once per distinct value and
+        shared while alive). The optimiser state carries over (``reset_optimizer``: a fresh one). No
+        recompilation: the system's values, handle and lambda are traced leaves.
+
+        Parameters
+        ----------
+        state : ShapeState
+            A state of this optimiser with ``parameterization="large_steps"``.
+        lambda_ : float
+            New ``lambda >= 0``; returns ``state`` unchanged when it equals the current one.
+        reset_optimizer : bool
+            Start the optax state afresh (Adam's moments refer to the old coordinates ``u``).
+        """
+        if state.system is None:
+            raise ValueError("set_large_steps_lambda needs parameterization='large_steps'")
+        lam = float(lambda_)
+        if not lam >= 0.0:
+            raise ValueError(f"large_steps_lambda must be >= 0; got {lam}")
+        current = np.asarray(state.system.lambda_)
+        if np.asarray(lam, current.dtype) == current:  # compared in the system's dtype (float32: 0.3 stays 0.3)
+            return state
+        raw = from_differential(state.params, state.system)  # A^{-1} u (before the free mask): positions kept
+        system = DifferentialSystem.build(self.mesh, lam, laplacian_kind=self.large_steps[1])  # type: ignore[arg-type]
+        self._keep = [o for o in self._keep if not isinstance(o, DifferentialSystem)] + [system]
+        params = to_differential(raw, system)
+        opt_state = self.optimizer.init(params) if reset_optimizer else state.opt_state
+        return state._replace(params=params, opt_state=opt_state, system=system)
 
     def refresh(self, state: ShapeState) -> ShapeState:
         """Host: refactorise the LOBPCG preconditioner ``C + s M`` at the current vertices (no-op without
@@ -744,7 +782,7 @@ def optimize_shape(
     lr: float = 1e-3,
     optimizer: optax.GradientTransformation | None = None,
     parameterization: str = "vertices",
-    large_steps_lambda: float = 10.0,
+    large_steps_lambda: float | Callable[[int], Any] = 10.0,
     large_steps_laplacian: str = "uniform",
     method: str = "auto",
     boundary: str = "neumann",
@@ -799,6 +837,15 @@ def optimize_shape(
         Nicolet et al. 2021 (see :class:`ShapeOptimizer`).
     large_steps_lambda, large_steps_laplacian
         ``lambda`` and ``L`` (``"uniform"`` or ``"cotangent"``) of the large-steps parameterisation.
+        ``large_steps_lambda`` may be a schedule ``step -> lambda`` (lambda continuation: start stiff, end
+        flexible), e.g. ``optax.piecewise_constant_schedule(10.0, {40: 0.1})``: before step ``i`` the positions
+        are re-expressed under ``lambda = schedule(i)`` when it changed
+        (:meth:`ShapeOptimizer.set_large_steps_lambda`: one host factorisation per distinct value, no
+        recompilation), recorded as ``metrics["large_steps_lambda"]``. Measured on the isospectral preset
+        (``benchmarks/RESULTS.md``, mesh health): lambda 10 -> 0.5 in five steps of 20 with
+        ``uniform_adam(30 * lr)`` flips no face at 1k and 16k, error 0.0076 / 0.0364 after 100 steps (plain Adam:
+        0.0061 / 0.0133, flipping faces mid-run); the uniform Laplacian's smoothing depends on the resolution, so
+        the same schedule is not as good at every size.
     method : {"auto", "lobpcg", "shift_invert", "dense"}
         Eigensolver (see module docstring); ``"lobpcg"`` warm-starts from the previous eigenvectors;
         ``"auto"``: shift-invert on CPU (up to :data:`AUTO_LOBPCG_N` unknowns: always, by default), LOBPCG on
@@ -901,6 +948,8 @@ def optimize_shape(
                 state = opt.refresh(state)
             if opt.use_lobpcg and not warm_start:
                 state = state._replace(block=x0_cold)
+            if opt.lambda_schedule is not None and i > 0:
+                state = opt.set_large_steps_lambda(state, float(opt.lambda_schedule(i)))
             decay = schedule(i).astype(dtype)
             new_state, info = step_fn(state, decay, jnp.asarray(lr_scale, dtype))
             loss_f = float(info.loss)
@@ -927,14 +976,17 @@ def optimize_shape(
                 if due:
                     state, retri = opt.retriangulate(state), True
             record["retriangulated"] = float(retri)
+            if state.system is not None:
+                record["large_steps_lambda"] = float(state.system.lambda_)
             evals_last = np.asarray(info.evals) if opt.n_eig is not None else None
             done = i + 1
             rec["loss"].append(loss_f)
             rec["iters"].append(record["solver_iterations"])
             rec["conv"].append(record["converged"])
             rec["time"].append(dt)
-            for key in (*info.metrics, "decay", "rejected", "retriangulated"):
-                mrec.setdefault(key, []).append(record[key])
+            for key in (*info.metrics, "decay", "rejected", "retriangulated", "large_steps_lambda"):
+                if key in record:
+                    mrec.setdefault(key, []).append(record[key])
             for key in qrec:
                 qrec[key].append(record[key])
             if not bar.disable:

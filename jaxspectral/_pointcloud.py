@@ -9,7 +9,10 @@ Pipeline (as ``robust_laplacian.point_cloud_laplacian``, without its quirks):
    The union of all fans, duplicates kept (a triangle can appear in the fans of its three corners), is a
    triangle soup on the cloud.
 2. **The robust mesh Laplacian of that soup** (:mod:`._robust`: mollification, tufted cover, intrinsic Delaunay
-   flips), divided by 3 as robust_laplacian does (each triangle appears in up to three fans).
+   flips), divided by 3 as robust_laplacian does (each triangle appears in up to three fans). The cover is built
+   and flipped on the soup's distinct triangles only: on the cover of the whole soup the further copies of a
+   triangle are closed two-triangle pillows, apart from the rest, each flipped at most once; they are added in
+   closed form with their multiplicities (the same operator, to rounding, flip for flip; :func:`_mesh_stage`).
 
 The soup and the flips depend on the positions only combinatorially; the matrices are smooth functions of the
 positions for a fixed soup and fixed flips, so gradients flow to the points (pass ``triangulation`` from
@@ -33,7 +36,10 @@ eigensolvers.
 
 from __future__ import annotations
 
+import hashlib
 import os
+from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from typing import Any
 
 import jax
@@ -45,15 +51,23 @@ import scipy.spatial
 from jaxtyping import Array, Float
 
 from ._errors import MeshError
+from ._geometry import (
+    _NEXT,
+    _PREV,
+    _safe_sqrt,
+    cotangents_from_squared_lengths,
+    face_areas_from_squared_lengths,
+)
 from ._io import read_points
-from ._mesh import Mesh
 from ._robust import (
+    DELAUNAY_EPS,
     IntrinsicTriangulation,
     _check_kind,
+    _flip_np,
     _flip_to_delaunay,
+    _intrinsic_values,
     _mollify_np,
     _tufted_cover,
-    intrinsic_laplacian,
 )
 from ._sparse import SparsityPattern, SymmetricSparse
 from ._topology import Topology
@@ -72,6 +86,11 @@ PROJECTED_RTOL = 1e-20
 #: turning (pseudo-)angles this close count as equal in the hull march: collinear inverted neighbours, i.e.
 #: neighbours cocircular with the centre
 ANGLE_TIE = 1e-12
+#: rows of the vectorised fan computation per block (bounds its (rows, k) temporaries)
+FAN_BLOCK = 8192
+#: host threads of the soup: the kNN queries (``cKDTree.query(workers=...)``) and the fan blocks (a thread pool;
+#: NumPy releases the GIL in its kernels). The result does not depend on it; 1 runs everything on one thread
+HOST_THREADS = 2
 
 
 def _listify(seq, limit: int = 8) -> str:
@@ -124,7 +143,7 @@ def _knn(p: np.ndarray, k: int) -> np.ndarray:
     todo = np.arange(n)
     while todo.size:
         q = k + 1 + extra
-        _, idx = tree.query(p[todo], k=q, workers=-1)
+        _, idx = tree.query(p[todo], k=q, workers=max(1, int(HOST_THREADS)))
         idx = idx.reshape(todo.size, q)
         diff = p[idx] - p[todo, None, :]
         d2 = np.einsum("nkj,nkj->nk", diff, diff)
@@ -157,10 +176,6 @@ def _check_duplicates(p: np.ndarray, nbrs: np.ndarray, order: np.ndarray) -> Non
         )
 
 
-#: rows of the vectorised fan computation per block (bounds its (rows, k) temporaries)
-FAN_BLOCK = 16384
-
-
 def _fans(p: np.ndarray, nbrs: np.ndarray) -> np.ndarray:
     """The union of the local Delaunay fans, (t, 3) indices into ``p``, each row ``(centre, a, b)``
     counter-clockwise in the centre's tangent frame; centres in index order.
@@ -170,13 +185,22 @@ def _fans(p: np.ndarray, nbrs: np.ndarray) -> np.ndarray:
     ``w = x / |x|^2`` about the centre, circles through the centre become lines and their interiors the half-planes
     away from it, so ``(centre, a, b)`` is Delaunay exactly when ``w_a w_b`` is an edge of the convex hull of the
     inverted neighbours with the centre on the hull's side. The hulls are traced by a gift-wrapping march
-    vectorised over the centres (a few steps each: a fan has ~6 triangles), in blocks of ``FAN_BLOCK`` centres.
+    vectorised over the centres (a few steps each: a fan has ~6 triangles), in blocks of ``FAN_BLOCK`` centres
+    run on ``HOST_THREADS`` threads (each row's result depends on that row only).
     Cocircular neighbours (collinear after the inversion) are all kept in the fan, which stays a Delaunay
     triangulation.
     """
     n = nbrs.shape[0]
-    out = [_fans_block(p, nbrs[s:s + FAN_BLOCK], np.arange(s, min(n, s + FAN_BLOCK)))
-           for s in range(0, n, FAN_BLOCK)]
+    threads = max(1, int(HOST_THREADS))
+    size = max(1, min(FAN_BLOCK, -(-n // threads)))  # at least one block per thread
+    starts = range(0, n, size)
+    block = lambda s: _fans_block(p, nbrs[s:s + size], np.arange(s, min(n, s + size)))  # noqa: E731
+    threads = min(threads, len(starts))
+    if threads > 1:  # blocks are independent and come back in order: the same soup for any thread count
+        with ThreadPoolExecutor(threads) as pool:
+            out = list(pool.map(block, starts))
+    else:
+        out = [block(s) for s in starts]
     out = [o for o in out if o.size]
     return np.concatenate(out) if out else np.zeros((0, 3), np.int64)
 
@@ -273,7 +297,8 @@ def point_cloud_triangles(points: Any, n_neighbors: int = 30) -> np.ndarray:
     valid Delaunay fan; the triangulation there is not unique, so neither is the mass). A planar
     neighbourhood is the ideal case. A neighbourhood that is nearly isotropic (a blob, or ``k`` much larger
     than the sampling of a thin part) has an ill-defined normal: the result is deterministic but not
-    stable under rotation there.
+    stable under rotation there. The kNN queries and the fans run on ``HOST_THREADS`` (a module constant of
+    ``jaxspectral._pointcloud``, 2) host threads; the soup does not depend on it.
     """
     p = _check_points(points, n_neighbors)
     soup_sorted, order = _sorted_soup(p, int(n_neighbors))
@@ -323,16 +348,23 @@ class PointCloudTriangulation:
         The lexicographic order of the points the triangulation was built from: the mesh stage runs on
         ``points[order]``, so that its result does not depend on the input order.
     intrinsic : IntrinsicTriangulation
-        The robust (tufted-cover) flips of the soup, in the labels of ``points[order]``.
+        The robust (tufted-cover) flips of the soup's *distinct* triangles, in the labels of ``points[order]``
+        (the further copies of a triangle are closed pillows of the cover, evaluated apart: see
+        :func:`point_cloud_triangulation`).
     n_neighbors : int
         ``k`` (informational; ``None`` when the soup was given).
     mollify_factor : float
         As for :func:`jaxspectral.intrinsic_triangulation`.
+    n_flips : int
+        Number of intrinsic flips on the tufted cover of the whole soup (pillows included).
+    pattern : SparsityPattern
+        The off-diagonal pattern of the stiffness, in input labels.
     """
 
-    def __init__(self, triangles: np.ndarray, order: np.ndarray, intrinsic: IntrinsicTriangulation,
-                 n_neighbors: int | None):
-        self.triangles = triangles
+    def __init__(self, triangles: np.ndarray | None, order: np.ndarray, intrinsic: IntrinsicTriangulation,
+                 n_neighbors: int | None, copies: dict | None = None, soup_sorted: np.ndarray | None = None):
+        self._triangles = triangles
+        self._soup_sorted = soup_sorted  # the fans in sorted labels, when ``triangles`` is left to be derived
         self.order = np.ascontiguousarray(order, np.int64)
         self.order.setflags(write=False)
         self.intrinsic = intrinsic
@@ -342,48 +374,217 @@ class PointCloudTriangulation:
         inv = np.empty(n, np.int64)
         inv[self.order] = np.arange(n)
         self._inverse = inv
+        copies = _no_copies() if copies is None else copies
+        pf, flipped = copies["faces"].astype(np.int64), copies["flipped"].astype(bool)
+        self.n_flips = intrinsic.n_flips + int(copies["count"][flipped].sum())
+        # the stiffness pattern in sorted labels: the intrinsic edges' pairs and the pillows' (a flipped pillow
+        # keeps two of its three edges, those at its corners 1 and 2; the one opposite corner 0 became a loop)
         pat = intrinsic.pattern
-        r, c = self.order[pat.rows], self.order[pat.cols]
-        lo, hi = np.minimum(r, c), np.maximum(r, c)
-        perm = np.lexsort((hi, lo))
-        self._offdiag_perm = perm  # entry e of the output is entry perm[e] of the sorted-label result
-        self.pattern = SparsityPattern(n, lo[perm], hi[perm])
+        kept = np.ones(pf.shape, bool)
+        kept[:, 0] = ~flipped
+        a = np.concatenate([pat.rows, pf[:, [1, 2, 0]][kept]]).astype(np.int64)
+        b = np.concatenate([pat.cols, pf[:, [2, 0, 1]][kept]]).astype(np.int64)
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        if pf.size:
+            uniq, entry = np.unique(lo * n + hi, return_inverse=True)
+            lo, hi = uniq // n, uniq % n
+        else:
+            entry = np.arange(lo.size)
+        k0 = pat.n_offdiag
+        pillow_entries = np.zeros(pf.shape, np.int64)
+        pillow_entries[kept] = entry[k0:]
+        pillow_entries[~kept] = pillow_entries[~kept[:, 0], 1]  # a loop: weight 0 on any entry of its pillow
+        r, c = self.order[lo], self.order[hi]
+        lo2, hi2 = np.minimum(r, c), np.maximum(r, c)
+        perm = np.lexsort((hi2, lo2))
+        self.pattern = SparsityPattern(n, lo2[perm], hi2[perm])
+        self._host_arrays = {
+            "order": _readonly(self.order, np.int64), "inverse": _readonly(inv, np.int64),
+            "perm": _readonly(perm, np.int64),  # entry e of the output is entry perm[e] of the sorted-label result
+            "rows": _readonly(lo), "cols": _readonly(hi), "intrinsic_entries": _readonly(entry[:k0]),
+            "pillow_entries": _readonly(pillow_entries), "pillow_faces": _readonly(pf),
+            "pillow_edges": _readonly(copies["edges"]), "pillow_count": _readonly(copies["count"]),
+            "pillow_flipped": _readonly(flipped, bool),
+        }
+        self._device: dict | None = None
+        digest = hashlib.sha1(intrinsic._digest.encode())
+        for key in ("order", "pillow_faces", "pillow_count", "pillow_flipped"):
+            arr = self._host_arrays[key]
+            digest.update(np.int64(arr.size).tobytes())
+            digest.update(arr.tobytes())
+        self._digest = digest.hexdigest()
+        self._meta = (n, lo.size, pf.shape[0])
+
+    def _arrays(self) -> dict:
+        """The index arrays of the assembly as device arrays (cached)."""
+        if self._device is None:
+            with jax.ensure_compile_time_eval():  # concrete device arrays, also when first asked inside a trace
+                self._device = jax.tree_util.tree_map(jax.device_put, self._host_arrays)
+        return self._device
 
     @property
     def n_points(self) -> int:
         return int(self.order.size)
 
+    @property
+    def triangles(self) -> np.ndarray:
+        if self._triangles is None:  # fans in the centres' input order (stable: within a fan, as computed)
+            soup = self.order[self._soup_sorted]
+            soup = np.ascontiguousarray(soup[np.argsort(soup[:, 0], kind="stable")], np.int32)
+            soup.setflags(write=False)
+            self._triangles = soup
+        return self._triangles
+
     def __hash__(self) -> int:
-        return hash((self.intrinsic, self.order.tobytes()))
+        return hash(self._digest)
 
     def __eq__(self, other: object) -> bool:
-        return (isinstance(other, PointCloudTriangulation) and other.intrinsic == self.intrinsic
-                and np.array_equal(other.order, self.order))
+        return isinstance(other, PointCloudTriangulation) and other._digest == self._digest
 
     def __repr__(self) -> str:
         return (f"PointCloudTriangulation(n_points={self.n_points}, n_triangles={self.triangles.shape[0]}, "
-                f"mollify_factor={self.mollify_factor}, n_flips={self.intrinsic.n_flips})")
+                f"mollify_factor={self.mollify_factor}, n_flips={self.n_flips})")
 
 
-def _soup_mesh(points_sorted: np.ndarray, soup_sorted: np.ndarray) -> Mesh:
-    """The soup as a mesh, without :class:`Mesh`'s validation: the soup has duplicate faces and non-manifold
-    edges and vertices by construction (nothing to report), and its faces are valid indices without repeats."""
-    topo = Topology.from_faces(soup_sorted, points_sorted.shape[0])
-    return Mesh.tree_unflatten(topo, (jnp.asarray(points_sorted),))
+def _readonly(a: np.ndarray, dtype=np.int32) -> np.ndarray:
+    a = np.ascontiguousarray(a, dtype=dtype)
+    a.setflags(write=False)
+    return a
 
 
-def _soup_triangulation(mesh: Mesh, factor: float) -> IntrinsicTriangulation:
-    """The robust flips of the soup mesh (as ``intrinsic_triangulation(mesh, "robust")``, with the stacked
-    cover)."""
-    v = np.asarray(mesh.vertices, np.float64)
-    topo = mesh.topology
+def _no_copies() -> dict:
+    z3, z = np.zeros((0, 3), np.int32), np.zeros(0, np.int32)
+    return {"faces": z3, "edges": z3, "count": z, "flipped": np.zeros(0, bool)}
+
+
+def _corner_cotangents(l2: np.ndarray) -> np.ndarray:
+    """Cotangents (t, 3) from squared lengths (t, 3), with the very operations of ``_robust._flip_to_delaunay``
+    (so that a pillow's flip decision is bit for bit the one the flips would take on the whole soup)."""
+    area = face_areas_from_squared_lengths(l2, np)
+    return (l2.sum(axis=1, keepdims=True) - 2.0 * l2) / (4.0 * area[:, None])
+
+
+def _distinct_triangles(soup: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct triangles of a soup as sorted vertex triples in lexicographic order (the soup's canonical
+    order: orientation plays no part in the tufted cover), int64 (u, 3), and how often each occurs (u,)."""
+    s = np.sort(soup, axis=1).astype(np.int64)
+    if n < 2**21:  # one int64 key per triangle, ordered as the rows
+        key, count = np.unique((s[:, 0] * n + s[:, 1]) * n + s[:, 2], return_counts=True)
+        distinct = np.stack([key // (n * n), key // n % n, key % n], axis=1)
+    else:
+        distinct, count = np.unique(s, axis=0, return_counts=True)
+    return distinct, count
+
+
+def _mesh_stage(ps: np.ndarray, distinct: np.ndarray, count: np.ndarray, factor: float
+                ) -> tuple[IntrinsicTriangulation, dict | None]:
+    """The robust flips of a soup given by its distinct triangles (:func:`_distinct_triangles`, labels of the
+    sorted points ``ps``) and their multiplicities, computed on the distinct triangles; the further copies come
+    back as pillows.
+
+    In the soup's canonical order (the sorted triples in lexicographic order, copies consecutive) the stacked
+    tufted cover (:func:`._robust._tufted_cover`) puts the copies ``t_1 .. t_k`` of a triangle next to each other
+    at all three of its edges, and glues the back sheet of ``t_i`` to the front sheet of ``t_(i+1)`` at all
+    three: these ``k - 1`` pairs are closed pillows (two triangles glued along their three edges), sharing no edge
+    with the rest, whose gluing is that of the cover of the distinct triangles alone. Flips never cross from one
+    part to another, and the mollification (mean length over the distinct edges, maximum over the faces) is the
+    same, so the cover of the soup is the cover of the distinct triangles plus the pillows, flip for flip.
+
+    A pillow of a non-obtuse triangle is Delaunay (each edge weight is the cotangent of
+    its angle); one whose obtuse edge has weight ``< -DELAUNAY_EPS`` (decided here with the flips' own
+    arithmetic) flips once, that edge becoming a loop, after which its two triangles ``(c, a, c)`` and
+    ``(c, b, c)`` are Delaunay and none of their edges is flippable. Returns ``None`` for the pillows if any
+    distinct triangle does not fit that account (then the caller flips the whole soup)."""
+    n = ps.shape[0]
+    topo = Topology.from_faces(distinct, n)
     e = topo.edges
-    le = np.sqrt(np.sum((v[e[:, 1]] - v[e[:, 0]]) ** 2, axis=1))
-    faces, he_edge, edge_he, origin = _tufted_cover(v, topo, stacked=True)
+    le = np.sqrt(np.sum((ps[e[:, 1]] - ps[e[:, 0]]) ** 2, axis=1))
+    q_in = (_mollify_np(le, topo.face_edges, factor) if factor > 0 else le) ** 2
+    faces, he_edge, edge_he, origin = _tufted_cover(ps, topo, stacked=True)
+    q = q_in[origin]
+    rounds = _flip_to_delaunay(q, faces, he_edge, edge_he)
+    intr = IntrinsicTriangulation("robust", factor, topo, faces, he_edge.reshape(-1, 3), edge_he, origin, rounds)
+    sel = np.flatnonzero(count > 1)
+    fe = topo.face_edges[sel].astype(np.int64)
+    fv = distinct[sel]
+    l2 = q_in[fe]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # edge k of the pillow: front corner k and back corner _BACK[k] (the back copy is (v0, v2, v1))
+        w = 0.5 * (_corner_cotangents(l2) + _corner_cotangents(l2[:, [0, 2, 1]])[:, [0, 2, 1]])
+        bad = w < -DELAUNAY_EPS
+        if np.any(bad.sum(axis=1) > 1):
+            return intr, None
+        rows = np.flatnonzero(bad.any(axis=1))
+        g = np.argmax(bad[rows], axis=1)
+        turn = (g[:, None] + np.arange(3)) % 3  # the obtuse corner first: (c, a, b), edges (ab, bc, ca)
+        l2r = np.take_along_axis(l2[rows], turn, axis=1)
+        new = _flip_np(l2r[:, 0], l2r[:, 1], l2r[:, 2], l2r[:, 2], l2r[:, 1])
+    good = np.isfinite(new)  # a non-finite new length: the flips leave that edge as it is
+    rows, turn = rows[good], turn[good]
+    fv[rows] = np.take_along_axis(fv[rows], turn, axis=1)  # a flipped pillow: its obtuse corner first
+    fe[rows] = np.take_along_axis(fe[rows], turn, axis=1)
+    flipped = np.zeros(sel.size, bool)
+    flipped[rows] = True
+    copies = {"faces": fv, "edges": fe, "count": count[sel] - 1}
+    return intr, {**{k: np.ascontiguousarray(v, np.int32) for k, v in copies.items()}, "flipped": flipped}
+
+
+def _soup_triangulation(ps: np.ndarray, canon: np.ndarray, factor: float) -> IntrinsicTriangulation:
+    """The robust flips of the whole soup ``canon`` (sorted triples in lexicographic order, copies included), as
+    ``intrinsic_triangulation(mesh, "robust")`` with the stacked cover: the reference :func:`_mesh_stage`
+    reproduces, and its fallback."""
+    topo = Topology.from_faces(canon, ps.shape[0])
+    e = topo.edges
+    le = np.sqrt(np.sum((ps[e[:, 1]] - ps[e[:, 0]]) ** 2, axis=1))
+    faces, he_edge, edge_he, origin = _tufted_cover(ps, topo, stacked=True)
     q = (_mollify_np(le, topo.face_edges, factor) if factor > 0 else le) ** 2
     q = q[origin].copy()
     rounds = _flip_to_delaunay(q, faces, he_edge, edge_he)
     return IntrinsicTriangulation("robust", factor, topo, faces, he_edge.reshape(-1, 3), edge_he, origin, rounds)
+
+
+@partial(jax.jit, static_argnames=("meta", "imeta"))
+def _cloud_values(x: Float[Array, "n 3"], arrays: dict, iarrays: dict, meta: tuple, imeta: tuple
+                  ) -> tuple[Array, Array, Array]:
+    """Stiffness diagonal (n,), off-diagonal (p,) and lumped mass (n,) of a point cloud, in input labels."""
+    n, p, n_pillows = meta
+    factor = imeta[1]
+    xs = x[arrays["order"]]
+    _, off, mdiag, _ = _intrinsic_values(xs, iarrays, imeta, "lumped")
+    vals, idx = [-off], [arrays["intrinsic_entries"]]
+    if n_pillows:
+        # the input edges' mollified squared lengths, as the replay computes them
+        e = iarrays["edges"]
+        d = xs[e[:, 1]] - xs[e[:, 0]]
+        q = jnp.sum(d * d, axis=1)
+        if factor > 0:
+            le = _safe_sqrt(q)
+            lf = le[iarrays["input_face_edges"]]
+            eps = jnp.maximum(jnp.max(lf - lf[:, _NEXT] - lf[:, _PREV]) + factor * jnp.mean(le), 0.0)
+            q = (le + eps) ** 2
+        l2 = q[arrays["pillow_edges"]]
+        area = face_areas_from_squared_lengths(l2)
+        cot = cotangents_from_squared_lengths(l2, area)
+        cnt = arrays["pillow_count"].astype(l2.dtype)
+        flip = arrays["pillow_flipped"][:, None]
+        # an unflipped pillow is its triangle twice: weight cot / 2 on each edge, mass A / 3 at each corner. A
+        # flipped one (c, a, b), obtuse at c: ab became the loop from c to its mirror image across ab, and the
+        # pillow the isosceles triangles (c, a, c) and (c, b, c), with base angles pi/2 - A and pi/2 - B and areas
+        # A n_a / |ab|^2 and A n_b / |ab|^2 (n_a = 4 A cot A): weight tan(A) / 2 on ca, tan(B) / 2 on cb, none
+        # on the loop; mass 2 A / 3 at c, A n_a / (6 |ab|^2) at a, A n_b / (6 |ab|^2) at b
+        tan = jnp.where(cot > 0, 0.5 / jnp.where(cot > 0, cot, 1.0), 0.0)  # 0 on a degenerate triangle
+        w = jnp.where(flip, jnp.stack([jnp.zeros_like(area), tan[:, 2], tan[:, 1]], axis=1), 0.5 * cot)
+        vals.append((cnt[:, None] * w).reshape(-1))
+        idx.append(arrays["pillow_entries"].reshape(-1))
+        share = jnp.stack([2.0 * jnp.ones_like(area), 2.0 * area * cot[:, 1] / l2[:, 0],
+                           2.0 * area * cot[:, 2] / l2[:, 0]], axis=1)
+        mass = jnp.where(flip, share, 1.0) * (cnt * area / 3.0)[:, None]
+        mdiag = mdiag + jax.ops.segment_sum(mass.reshape(-1), arrays["pillow_faces"].reshape(-1), num_segments=n)
+    w = jax.ops.segment_sum(jnp.concatenate(vals), jnp.concatenate(idx), num_segments=p)
+    diag = (jax.ops.segment_sum(w, arrays["rows"], num_segments=n, indices_are_sorted=True)
+            + jax.ops.segment_sum(w, arrays["cols"], num_segments=n))
+    inv = arrays["inverse"]
+    return diag[inv] / 3.0, -w[arrays["perm"]] / 3.0, mdiag[inv] / 3.0
 
 
 def point_cloud_triangulation(
@@ -410,30 +611,38 @@ def point_cloud_triangulation(
     ------
     MeshError, ValueError, TypeError
         As :func:`point_cloud_triangles`; ``ValueError`` for a negative or non-finite ``mollify_factor``.
+
+    Notes
+    -----
+    The tufted cover is built and flipped on the soup's distinct triangles; the other copies of a triangle (a
+    triangle lies in the fans of two or three of its corners) are closed pillows of the cover of the whole soup,
+    kept as closed-form terms with multiplicities. The operator is the one of the cover of the whole soup
+    (same pattern, same number of flips, values equal to rounding); at ~2.8 copies per distinct triangle
+    (a closed surface, 30 neighbours) the mesh stage costs about a quarter of the whole soup's.
     """
     factor = _check_kind("robust", mollify_factor)
     if triangles is None:  # the soup straight in the sorted labels the mesh stage runs on
         p = _check_points(points, n_neighbors)
         ss, order = _sorted_soup(p, int(n_neighbors))
-        soup = order[ss]
-        soup = np.ascontiguousarray(soup[np.argsort(soup[:, 0], kind="stable")], np.int32)
-        k: int | None = int(n_neighbors)
+        soup, k = None, int(n_neighbors)
     else:
         p = _check_points(points, 2)
         soup = np.asarray(triangles)
         if soup.ndim != 2 or soup.shape[1] != 3 or not np.issubdtype(soup.dtype, np.integer):
             raise MeshError(f"triangles must be an integer array of shape (t, 3); got {soup.dtype} {soup.shape}")
         soup = np.array(soup, np.int32)
+        soup.setflags(write=False)
         order = _lex_order(p)
         inv = np.empty(order.size, np.int64)
         inv[order] = np.arange(order.size)
         ss = inv[soup]
         k = None
-    ss = np.sort(ss, axis=1)  # orientation plays no part in the tufted cover: sorted triples
-    ss = ss[np.lexsort((ss[:, 2], ss[:, 1], ss[:, 0]))]  # a canonical face order, copies consecutive
-    intr = _soup_triangulation(_soup_mesh(p[order], ss), factor)
-    soup.setflags(write=False)
-    return PointCloudTriangulation(soup, order, intr, k)
+    distinct, count = _distinct_triangles(ss, p.shape[0])
+    ps = p[order]
+    intr, copies = _mesh_stage(ps, distinct, count, factor)
+    if copies is None:  # a case the pillows do not cover: flip the whole soup
+        intr = _soup_triangulation(ps, np.repeat(distinct, count, axis=0), factor)
+    return PointCloudTriangulation(soup, order, intr, k, copies, soup_sorted=ss if soup is None else None)
 
 
 def point_cloud_laplacian(
@@ -505,14 +714,8 @@ def point_cloud_laplacian(
         x = x.astype(jnp.result_type(float))
     if x.shape != (tri.n_points, 3):
         raise MeshError(f"points must have shape {(tri.n_points, 3)} for this triangulation; got {x.shape}")
-    mesh = Mesh.tree_unflatten(tri.intrinsic.topology, (x[tri.order],))
-    C, M = intrinsic_laplacian(mesh, "lumped", "robust", tri.mollify_factor, tri.intrinsic)
-    inv = tri._inverse
-    diag = C.diag[inv] / 3.0
-    off = C.offdiag[tri._offdiag_perm] / 3.0
-    mdiag = M.diag[inv] / 3.0
-    n = tri.n_points
-    return SymmetricSparse(tri.pattern, diag, off), SymmetricSparse(SparsityPattern.diagonal(n), mdiag,
+    diag, off, mdiag = _cloud_values(x, tri._arrays(), tri.intrinsic._arrays(jnp), tri._meta, tri.intrinsic._meta)
+    return SymmetricSparse(tri.pattern, diag, off), SymmetricSparse(SparsityPattern.diagonal(tri.n_points), mdiag,
                                                                   jnp.zeros(0, mdiag.dtype))
 
 

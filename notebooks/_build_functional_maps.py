@@ -243,14 +243,14 @@ def loss(theta, solver="closed_form"):
     return -jnp.mean(logp[jnp.arange(len(train)), x_train])
 
 theta0 = jnp.zeros(A0.shape[1])
-g_cf = jax.grad(loss)(theta0)
-g_it = jax.grad(loss)(theta0, "lbfgs")
-print(f"{A0.shape[1]} weights; loss {float(loss(theta0)):.4f}; gradient closed form vs optimistix (implicit): "
+value_and_grad = jax.jit(jax.value_and_grad(loss))  # compiled once: the training below reuses it
+loss0, g_cf = value_and_grad(theta0)
+g_it = jax.jit(jax.grad(loss), static_argnums=1)(theta0, "lbfgs")
+print(f"{A0.shape[1]} weights; loss {float(loss0):.4f}; gradient closed form vs optimistix (implicit): "
       f"relative difference {float(jnp.linalg.norm(g_it - g_cf) / jnp.linalg.norm(g_cf)):.1e}")'''),
     new_markdown_cell("Adam on `theta` (optax: `optax.adam(0.1)`, its `init` / `update` and `optax.apply_updates`), "
                       "each step a fit and its gradient:"),
     new_code_cell('''steps = 15 if QUICK else 30
-value_and_grad = jax.jit(jax.value_and_grad(loss))
 optimizer = optax.adam(0.1)
 theta, state, history = theta0, optimizer.init(theta0), []
 t0 = time.perf_counter()
@@ -259,7 +259,7 @@ for _ in range(steps):
     updates, state = optimizer.update(g, state, theta)
     theta = optax.apply_updates(theta, updates)
     history.append(float(value))
-history.append(float(loss(theta)))
+history.append(float(value_and_grad(theta)[0]))
 print(f"{steps} steps in {time.perf_counter() - t0:.1f} s: loss {history[0]:.4f} -> {history[-1]:.4f}")
 
 learned = {}

@@ -86,28 +86,39 @@ Three ways to run the same problem, each reporting its mesh health along the way
 minimum triangle quality `4 sqrt(3) A / sum l^2` and the flipped faces of every evaluated step):
 
 - the preset: Adam on the vertex positions (`optax.adam`, any optax transformation can be passed as `optimizer=`);
-- the same with a stronger triangle-quality barrier (faces pushed back below 80% of their initial quality);
-- large steps (Nicolet et al. 2021): Adam on the differential coordinates `u = (I + lambda L) x`, recovered by a
-  sparse Cholesky solve whose factor is made once (`parameterization="large_steps"`).
+- the same with a stronger triangle-quality barrier (faces pushed back below 80% of their initial quality) and
+  `reject_flips=True`: a step that would flip a face is refused and retried at half the size;
+- large steps (Nicolet et al. 2021): "uniform Adam" on the differential coordinates `u = (I + lambda L) x`,
+  recovered by a sparse Cholesky solve (`parameterization="large_steps"`), with a lambda continuation
+  (`large_steps_lambda=` a schedule): stiff at the start, flexible at the end, one factorisation per value and no
+  recompilation.
 
-Note the start: round_cuber_1000's worst triangle already has quality 0.16."""),
+Note the start: round_cuber_1000's worst triangle already has quality 0.16, and edge flips of the same vertices
+(`js.improve_triangulation`) lift it only to 0.20 within a 5-degree dihedral budget. At 1k vertices and 100 steps
+(`benchmarks/RESULTS.md`, "Mesh health"): the preset reaches error 0.0061 but passes through quality 0.020 and
+flips faces mid-run; the barrier with flip rejection 0.0058 at quality 0.106 and no flip; the continuation
+0.0076 at 0.094, no flip. At 4k and 16k neither healthy variant keeps the preset's error in 100 steps."""),
     new_code_cell('''import optax
 
+steps_c = 10 if QUICK else 100
+share = max(steps_c // 5, 1)
 edges = np.asarray(source.vertices)[source.edges]
 mean_edge = float(np.mean(np.linalg.norm(edges[:, 0] - edges[:, 1], axis=1)))
 variants = {
     "Adam (preset)": {},
-    "Adam + quality barrier": dict(quality_fraction=0.8, weights=js.IsoWeights(quality=1.0)),
-    "large steps, lambda 0.2": dict(parameterization="large_steps", large_steps_lambda=0.2,
-                                    optimizer=optax.adam(0.04 * mean_edge)),
+    "Adam + barrier + reject flips": dict(quality_fraction=0.8, weights=js.IsoWeights(quality=1.0),
+                                          reject_flips=True),
+    # five lambda values from 10 to 0.5 (geometric), an equal share of the steps each
+    "large steps, lambda 10 -> 0.5": dict(parameterization="large_steps",
+                                          large_steps_lambda=lambda i: 10.0 * 0.05 ** (min(i // share, 4) / 4),
+                                          optimizer=js.uniform_adam(30 * 0.04 * mean_edge)),
 }
-steps_c = 10 if QUICK else 100
 runs = {}
 for name, kw in variants.items():
     r = js.isospectralize(source, target, K, steps_c, method="shift_invert", **kw)
     runs[name] = r
     mq = r.history.mesh_quality
-    print(f"{name:<26} error {r.history.metrics['eig_error'][-1]:.4f}  min quality along the run "
+    print(f"{name:<30} error {r.history.metrics['eig_error'][-1]:.4f}  min quality along the run "
           f"{mq['min_quality'].min():.3f}  max flipped {mq['n_flipped'].max()}  "
           f"{np.median(r.history.time[1:]) * 1e3:.0f} ms/step")
 fig, axes = plt.subplots(1, 2, figsize=(10, 3))

@@ -239,3 +239,22 @@ def test_vmap_over_meshes_with_same_connectivity():
         h, w = descr(verts[i])
         np.testing.assert_allclose(batched_w[i], w, rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(batched_h[i], h, rtol=1e-8, atol=1e-12)
+
+
+def test_diffusion_distance_gradient_same_under_jit():
+    """The distance is 0 at its own source: a compiled program may leave ~1e-17 of rounding in ``d2(s, s)`` there,
+    whose ``1 / sqrt`` once swamped the exact-cluster gradient under ``jit`` (2.6e-4 relative on icosphere(2))."""
+    mesh = js.shapes.icosphere(2)
+    C, M = js.laplacian(mesh)
+    ev, U = js.eigsh(C, M, 16, method="dense")
+    src = jnp.asarray([0, 17, 100])
+    w = jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.5, size=mesh.n_vertices))
+    for exact in (True, False):
+        def loss(ev, U, exact=exact):
+            return jnp.sum(js.diffusion_distance(ev, U, 0.2, src, exact_clusters=exact) * w[None, :])
+
+        eager = jax.grad(loss, argnums=(0, 1))(ev, U)
+        jitted = jax.jit(jax.grad(loss, argnums=(0, 1)))(ev, U)
+        for a, b in zip(eager, jitted, strict=True):
+            assert _rel(a, b) < 1e-10, (exact, _rel(a, b))
+        assert bool(jnp.all(jnp.isfinite(eager[1])))

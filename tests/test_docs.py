@@ -4,8 +4,10 @@
 ``JAXSPECTRAL_DOCS_SITE``, already built by ``make docs``) and :func:`check_site` asserts, in a real browser, that
 the quickstart, the ``eigsh`` API entry (signature and parameters) and a rendered notebook (its images and its
 interactive plotly view) appear, that no page has a broken internal link or a failed request or script, and saves
-screenshots into ``site/_screenshots/``. ``test_check_fails_on_a_broken_site`` shows the check is not blind: on a
-small fixture site with one thing broken per page it reports each, and passes once they are mended.
+screenshots into ``site/_screenshots/``. The notebook it renders is executed by the test itself, with its headline
+assertions (tests/test_notebooks.py leaves it out): one execution serves both checks.
+``test_check_fails_on_a_broken_site`` shows the check is not blind: on a small fixture site with one thing broken
+per page it reports each, and passes once they are mended.
 """
 
 from __future__ import annotations
@@ -253,11 +255,12 @@ def _check_notebook(page, screenshots: Path | None) -> list[str]:
 # -- tests -----------------------------------------------------------------------------------------------------------
 
 
-def _build(site: Path) -> float:
+def _build(site: Path, executed: Path) -> float:
     env = {**os.environ, "JAXSPECTRAL_NB_QUICK": os.environ.get("JAXSPECTRAL_NB_QUICK", "1"),
            "OPENBLAS_NUM_THREADS": "1", "NO_MKDOCS_2_WARNING": "1",
-           # execute only the notebook whose rendering is checked: tests/test_notebooks.py executes all of them
-           "JAXSPECTRAL_DOCS_EXECUTE": NOTEBOOK.split("/")[1]}
+           # the notebook whose rendering is checked was executed by the test (executed/ holds it): it renders as it
+           # is; the others render without outputs (tests/test_notebooks.py executes them)
+           "JAXSPECTRAL_DOCS_EXECUTE": NOTEBOOK.split("/")[1], "JAXSPECTRAL_DOCS_EXECUTED": str(executed)}
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(site)], cwd=ROOT,
                           env=env, capture_output=True, text=True, timeout=900)
@@ -265,14 +268,25 @@ def _build(site: Path) -> float:
     return time.perf_counter() - t0
 
 
-def test_site_builds_and_renders(oracle):
+def test_site_builds_and_renders(oracle, monkeypatch, tmp_path):
+    """The notebook page checked here is also the execution test of its notebook (``RUN_BY_THE_DOCS_TEST`` of
+    tests/test_notebooks.py): it runs in quick mode with its headline assertions first (wherever nbclient is
+    installed), then the site is built around that executed notebook, so it is executed once, not twice."""
+    from .test_notebooks import NOTEBOOK_DIR, RUN_BY_THE_DOCS_TEST, run_notebook
+
+    name = NOTEBOOK.split("/")[1] + ".ipynb"
+    assert name in RUN_BY_THE_DOCS_TEST
+    nb = run_notebook(NOTEBOOK_DIR / name, monkeypatch, oracle, mpl_backend="module://matplotlib_inline.backend_inline")
     oracle("mkdocs")
     oracle("playwright")
     chromium = _chromium()
     given = os.environ.get("JAXSPECTRAL_DOCS_SITE")
     site = Path(given) if given else ROOT / "site"
     if not given:
-        _build(site)
+        executed = tmp_path / "notebooks"
+        executed.mkdir()
+        oracle("nbformat").write(nb, executed / name)
+        _build(site, executed)
     assert (site / "index.html").is_file(), f"no built site at {site}"
     shots = site / "_screenshots"
     problems = check_site(site, shots, chromium)

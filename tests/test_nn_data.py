@@ -337,6 +337,38 @@ def test_cache_keyed_by_contents(serial, tmp_path):
     assert _cache.mesh_digest(mesh) == _cache.mesh_digest((np.asarray(mesh.vertices), np.asarray(mesh.faces)))
 
 
+def test_file_index_serves_hits_without_parsing(serial, tmp_path, monkeypatch):
+    ds, cache, paths, _ = serial
+    cache2 = tmp_path / "c"
+    shutil.copytree(cache, cache2)
+    index = sorted((cache2 / _cache.INDEX_DIR).iterdir())
+    assert len(index) == N_SHAPES and all(p.suffix == ".json" for p in index)  # one record per file, no .tmp
+
+    def no_parsing(*args, **kwargs):
+        raise AssertionError("a known file was parsed")
+
+    with monkeypatch.context() as m:  # every file known: hits from the bytes' hash, no mesh parsed, no task run
+        m.setattr(_cache, "_read_shape", no_parsing)
+        again, st = preprocess(ds, cache2, k=K, engine="serial", return_stats=True)
+    assert again == [cache2 / p.name for p in paths] and st["status"] == ["hit"] * N_SHAPES
+    # without the index (or with unusable records) the task parses, finds the hits and writes the index again
+    shutil.rmtree(cache2 / _cache.INDEX_DIR)
+    (cache2 / _cache.INDEX_DIR).mkdir()
+    for p in index[:2]:
+        p.write_text("{not json")
+    _, st = preprocess(ds, cache2, k=K, engine="serial", return_stats=True)
+    assert st["status"] == ["hit"] * N_SHAPES
+    assert sorted((cache2 / _cache.INDEX_DIR).iterdir()) == index
+    # a file rewritten in place with other contents: new bytes, another record, a new entry
+    mesh = js.load_mesh(ds.paths[0], dtype="float64")
+    moved = tmp_path / "tr_reg_000.off"
+    shutil.copyfile(ds.paths[0], moved)
+    assert preprocess([moved], cache2, k=K, engine="serial", return_stats=True)[1]["status"] == ["hit"]
+    js.save_mesh(mesh.replace(vertices=mesh.vertices * 1.01), moved)
+    (p_new,), st = preprocess([moved], cache2, k=K, engine="serial", return_stats=True)
+    assert st["status"] == ["computed"] and p_new.name not in {p.name for p in paths}
+
+
 def _rewrite(path, change):
     with np.load(path) as z:
         arrays = {name: z[name] for name in z.files}

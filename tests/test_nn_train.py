@@ -143,6 +143,19 @@ def test_deep_match_fields(shapes):
     np.testing.assert_allclose(np.asarray(plain.fmap_fit), np.asarray(res.fmap_fit))
     with pytest.raises(ValueError, match="needs 60 eigenpairs; the operators have 24 and 24"):
         T.deep_match(net, a, c, layer=LAYER, k_final=50)
+    # ZoomOut from the layer's point map projected on the first k_start functions
+    small = T.deep_match(net, a, c, layer=LAYER, k_final=16, k_start=6)
+    np.testing.assert_array_equal(np.asarray(small.p2p_fit), np.asarray(res.p2p_fit))
+    C6 = c.ops.evecs[:, :6].T @ (c.ops.mass[:, None] * a.ops.evecs[res.p2p_fit, :6])
+    ref_map, ref_p2p = js.zoomout(C6, a.ops.evecs, c.ops.evecs, T._diag_mass(c.ops.mass), k_end=16, oversample=1.2,
+                                  nn_dtype=jnp.float32)
+    np.testing.assert_array_equal(np.asarray(small.p2p_21), np.asarray(ref_p2p))
+    np.testing.assert_allclose(np.asarray(small.fmap_12), np.asarray(ref_map), atol=1e-12)
+    assert small.weights["k_start"] == 6 and small.fmap_12.shape == (k2, 16)
+    with pytest.raises(ValueError, match=r"k_start = 0 must be in \[1, 24\]"):
+        T.deep_match(net, a, c, layer=LAYER, k_final=16, k_start=0)
+    with pytest.raises(ValueError, match="k_final = 16 is smaller than the start map size k = 20"):
+        T.deep_match(net, a, c, layer=LAYER, k_final=16, k_start=20)
     with pytest.raises(ValueError, match="adapt_steps > 0 needs a key"):
         T.deep_match(net, a, c, layer=LAYER, adapt_steps=2)
 

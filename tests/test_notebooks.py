@@ -45,6 +45,9 @@ assert run.compilations == (1 if QUICK else 4), run.compilations
     "shape_optimisation.ipynb": """
 _e = res.history.metrics["eig_error"]
 assert _e[-1] < 0.5 * _e[0], ("the isospectral error must fall", _e[0], _e[-1])
+for _name in ("Adam + barrier + reject flips", "large steps, lambda 10 -> 0.5"):
+    _mq = runs[_name].history.mesh_quality
+    assert int(_mq["n_flipped"].max()) == 0, (_name, "flipped faces", _mq["n_flipped"])
 """,
 }
 
@@ -66,13 +69,25 @@ def test_notebook_matches_its_builder(name, oracle):
     assert [(c.cell_type, c.source) for c in nb.cells] == built, f"{name} is stale: run notebooks/{module}.py"
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
-def test_notebook_runs(path, monkeypatch, oracle):
+#: XLA flag of the notebook kernels (quick mode compiles more than it computes)
+FAST_COMPILE = "--xla_backend_optimization_level=0"
+#: notebooks that tests/test_docs.py::test_site_builds_and_renders executes (through :func:`run_notebook`, with
+#: their headline assertions) and then renders in the site it checks: one execution serves both tests
+RUN_BY_THE_DOCS_TEST = ("functional_maps.ipynb",)
+
+
+def run_notebook(path: Path, monkeypatch: pytest.MonkeyPatch, oracle, mpl_backend: str = "Agg"):
+    """Execute the notebook ``path`` in quick mode (``JAXSPECTRAL_NB_QUICK=1``), then its :data:`HEADLINES` in the
+    same kernel; fail on any error. Returns the executed notebook, without the headline cell (as the docs render
+    it: ``mpl_backend="module://matplotlib_inline.backend_inline"`` keeps the figures as outputs)."""
     nbformat = oracle("nbformat")
     nbclient = oracle("nbclient")
     oracle("matplotlib")
     monkeypatch.setenv("JAXSPECTRAL_NB_QUICK", "1")
-    monkeypatch.setenv("MPLBACKEND", "Agg")
+    monkeypatch.setenv("MPLBACKEND", mpl_backend)
+    # quick runs are compile-bound: XLA's CPU backend without LLVM optimisation compiles ~30-40% faster and runs
+    # the few quick steps a little slower (measured: 18-29% less CPU per notebook, the same printed figures)
+    monkeypatch.setenv("XLA_FLAGS", " ".join(filter(None, (os.environ.get("XLA_FLAGS"), FAST_COMPILE))))
     nb = nbformat.read(path, as_version=4)
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "commit notebooks without outputs"
     nb.cells.append(nbformat.v4.new_code_cell(HEADLINES[path.name].strip()))
@@ -82,3 +97,18 @@ def test_notebook_runs(path, monkeypatch, oracle):
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
     assert not errors, [f"{e.ename}: {e.evalue}" for e in errors]
     assert os.environ["JAXSPECTRAL_NB_QUICK"] == "1"
+    nb.cells.pop()
+    return nb
+
+
+def test_every_notebook_runs_somewhere():
+    from . import test_docs
+
+    assert set(RUN_BY_THE_DOCS_TEST) == {Path(test_docs.NOTEBOOK).name + ".ipynb"}
+    assert set(RUN_BY_THE_DOCS_TEST) <= {p.name for p in NOTEBOOKS}
+
+
+@pytest.mark.parametrize("path", [p for p in NOTEBOOKS if p.name not in RUN_BY_THE_DOCS_TEST],
+                         ids=[p.name for p in NOTEBOOKS if p.name not in RUN_BY_THE_DOCS_TEST])
+def test_notebook_runs(path, monkeypatch, oracle):
+    run_notebook(path, monkeypatch, oracle)

@@ -346,6 +346,47 @@ def test_user_loop_init_step(dtype, sphere):
     assert int(info.n_flipped) == 0 and 0 < float(info.min_quality) <= 1
 
 
+def test_large_steps_lambda_continuation(sphere):
+    """A lambda schedule: the driver re-expresses the positions under each new lambda (vertices unchanged, one
+    factorisation per distinct value, no recompilation of the step) and records the lambda of every step. The
+    continuation does not depend on the eigensolve: a loss of the positions alone keeps the test cheap."""
+    from jaxspectral import _largesteps as jl
+
+    goal = sphere.vertices * jnp.array([[1.2, 1.0, 0.9]])
+
+    def loss_fn(v, evals, evecs, decay):
+        d = jnp.mean((v - goal) ** 2)
+        return d, {"dist": d}
+
+    schedule = lambda i: 5.0 if i < 2 else 0.25  # noqa: E731
+    kw = dict(parameterization="large_steps", optimizer=optax.adam(1e-2), large_steps_lambda=schedule)
+    so = jo.ShapeOptimizer(sphere, loss_fn, **kw)
+    state, step = so.init(), jax.jit(so.step)
+    assert float(state.system.lambda_) == 5.0
+    state, _ = step(state)
+    v = so.vertices(state)
+    n_fact = jl.N_FACTORIZATIONS[0]
+    moved = so.set_large_steps_lambda(state, so.lambda_schedule(2))
+    assert float(moved.system.lambda_) == 0.25 and jl.N_FACTORIZATIONS[0] == n_fact + 1
+    np.testing.assert_allclose(so.vertices(moved), v, rtol=0, atol=1e-12)  # same positions, other coordinates
+    assert not np.allclose(moved.params, state.params)
+    assert so.set_large_steps_lambda(moved, 0.25) is moved
+    moved, info = step(moved)
+    assert step._cache_size() == 1 and np.isfinite(float(info.loss))
+    fresh = so.set_large_steps_lambda(moved, 5.0, reset_optimizer=True)
+    assert int(fresh.opt_state[0].count) == 0 and int(moved.opt_state[0].count) == 2
+    res = jo.optimize_shape(sphere, loss_fn, 5, **kw)
+    np.testing.assert_array_equal(res.history.metrics["large_steps_lambda"], [5.0, 5.0, 0.25, 0.25, 0.25])
+    assert res.history.metrics["dist"][-1] < res.history.metrics["dist"][0]
+    with pytest.raises(ValueError, match="large_steps_lambda must be >= 0"):
+        so.set_large_steps_lambda(moved, -1.0)
+    with pytest.raises(ValueError, match="large_steps_lambda must be >= 0"):
+        jo.ShapeOptimizer(sphere, loss_fn, parameterization="large_steps", large_steps_lambda=lambda i: -1.0)
+    plain = jo.ShapeOptimizer(sphere, loss_fn)
+    with pytest.raises(ValueError, match="needs parameterization='large_steps'"):
+        plain.set_large_steps_lambda(plain.init(), 1.0)
+
+
 def test_large_steps_keeps_planar_and_fixed_vertices():
     sq = js.shapes.square(6)
     k = 4

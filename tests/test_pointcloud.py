@@ -89,6 +89,46 @@ def test_soup(oracle):
         np.testing.assert_array_equal(np.asarray(M.diag), np.asarray(M1.diag))
 
 
+# -- the mesh stage on the distinct triangles; threads -----------------------------------------------------------------
+
+
+def test_copies_as_pillows_and_threads_change_nothing(monkeypatch):
+    """The soup's repeated triangles are evaluated as pillows of the tufted cover (closed form) beside the cover
+    of its distinct triangles: the same operator, flip for flip, as the cover of the whole soup (the fallback);
+    the host thread count and block size change nothing at all."""
+    from jaxspectral import _pointcloud as pc
+
+    p = sphere_random(300, seed=14) * np.array([1.0, 0.8, 0.6])
+    tri = js.point_cloud_triangulation(p, n_neighbors=12)
+    flipped = tri._host_arrays["pillow_flipped"]
+    assert 0 < flipped.sum() < flipped.size  # unflipped and flipped pillows both occur
+    C, M = js.point_cloud_laplacian(p, triangulation=tri)
+    stage = pc._mesh_stage
+    monkeypatch.setattr(pc, "_mesh_stage", lambda *a: (stage(*a)[0], None))  # force the whole-soup cover
+    ref = js.point_cloud_triangulation(p, n_neighbors=12)
+    assert ref._meta[2] == 0 and ref.intrinsic.faces.shape[0] == 2 * ref.triangles.shape[0]
+    assert ref.n_flips == tri.n_flips and ref.intrinsic.n_flips > tri.intrinsic.n_flips
+    C_ref, M_ref = js.point_cloud_laplacian(p, triangulation=ref)
+    np.testing.assert_array_equal(np.asarray(C.pattern.rows), np.asarray(C_ref.pattern.rows))
+    np.testing.assert_array_equal(np.asarray(C.pattern.cols), np.asarray(C_ref.pattern.cols))
+    A, A_ref = dense(C), dense(C_ref)
+    assert np.abs(A - A_ref).max() <= 1e-12 * np.abs(A_ref).max()
+    np.testing.assert_allclose(np.asarray(M.diag), np.asarray(M_ref.diag), rtol=1e-13)
+    monkeypatch.setattr(pc, "_mesh_stage", stage)
+    monkeypatch.setattr(pc, "FAN_BLOCK", 64)  # several blocks
+    results = []
+    for threads in (1, 2):
+        monkeypatch.setattr(pc, "HOST_THREADS", threads)
+        results.append((js.point_cloud_triangles(p, n_neighbors=12), js.point_cloud_triangulation(p, n_neighbors=12)))
+    (t1, tri1), (t2, tri2) = results
+    np.testing.assert_array_equal(t1, t2)
+    np.testing.assert_array_equal(t1, tri.triangles)
+    assert tri1 == tri2 == tri
+    C2, M2 = js.point_cloud_laplacian(p, triangulation=tri2)
+    np.testing.assert_array_equal(dense(C2), A)
+    np.testing.assert_array_equal(np.asarray(M2.diag), np.asarray(M.diag))
+
+
 # -- invariance ------------------------------------------------------------------------------------------------------
 
 
@@ -130,7 +170,10 @@ def test_sphere_spectrum_beats_robust_laplacian(cloud, oracle):
     ours = sphere_errors(C.to_scipy(), M.to_scipy())
     L, M_ref = rl.point_cloud_laplacian(p)
     ref = sphere_errors(L, M_ref)
-    assert ours.max() < 0.1 * 20 and ours.sum() <= ref.sum() and ours.max() <= ref.max() * 1.001, (ours, ref)
+    # on the Fibonacci cloud the two operators coincide (to ~1e-15: the same fans), so the sums agree to the
+    # eigensolver's rounding, which decides a plain <= either way
+    assert ours.max() < 0.1 * 20 and ours.sum() <= ref.sum() * (1 + 1e-9) and ours.max() <= ref.max() * 1.001, (
+        ours, ref)
 
 
 # -- gradients -------------------------------------------------------------------------------------------------------
@@ -139,7 +182,7 @@ def test_sphere_spectrum_beats_robust_laplacian(cloud, oracle):
 def test_gradient_matches_central_differences():
     p = jnp.asarray(sphere_random(150, seed=8) * np.array([1.0, 0.8, 0.6]))
     tri = js.point_cloud_triangulation(p, n_neighbors=10)
-    assert tri.intrinsic.n_flips > 0
+    assert tri.n_flips > 0
     x = jnp.asarray(np.sin(3 * np.asarray(p)[:, 0]) + np.cos(2 * np.asarray(p)[:, 1]))
 
     @jax.jit

@@ -11,6 +11,7 @@ import subprocess
 import sys
 import termios
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -84,27 +85,34 @@ def test_no_bar_when_not_a_terminal(monkeypatch, capsys):
 
 
 _SCRIPT = textwrap.dedent("""
+    import sys
     import jax
     jax.config.update("jax_enable_x64", True)
     import numpy as np
     import jaxspectral as js
     mesh = js.shapes.ellipsoid(1)
     target = np.asarray(js.spectrum(js.shapes.icosphere(1), 6)[0])
-    res = js.isospectralize(mesh, target, k=5, steps=100, tol=0.0)
-    print("done", res.history.loss.shape[0])
+    res = js.isospectralize(mesh, target, k=5, steps=100, tol=0.0)  # stderr: the terminal
+    print("done", res.history.loss.shape[0], flush=True)
+    with open(sys.argv[1], "w") as log:  # then stderr captured in a file, as in CI logs
+        sys.stderr = log
+        res = js.isospectralize(mesh, target, k=5, steps=100, tol=0.0)
+        sys.stderr = sys.__stderr__
+    print("logged", res.history.loss.shape[0])
 """)
 
 
-def _run(stderr_tty: bool) -> tuple[str, str]:
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "JAX_PLATFORMS": "cpu"}
+def _run(log: Path) -> tuple[str, str]:
+    """Run :data:`_SCRIPT` with stderr a real pseudo-terminal (120 columns); returns its stdout and what the
+    terminal showed. The second run writes its stderr to ``log``. One process for both (one start and import of
+    JAX); XLA without LLVM optimisation, since the tiny problem's cost is compilation."""
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "JAX_PLATFORMS": "cpu",
+           "XLA_FLAGS": " ".join(filter(None, (os.environ.get("XLA_FLAGS"), "--xla_backend_optimization_level=0")))}
     env.pop("TQDM_DISABLE", None)
-    if not stderr_tty:
-        proc = subprocess.run([sys.executable, "-c", _SCRIPT], capture_output=True, text=True, env=env, timeout=300)
-        assert proc.returncode == 0, proc.stderr
-        return proc.stdout, proc.stderr
     leader, follower = pty.openpty()
     fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 120, 0, 0))  # a 120-column terminal
-    proc = subprocess.Popen([sys.executable, "-c", _SCRIPT], stdout=subprocess.PIPE, stderr=follower, env=env)
+    proc = subprocess.Popen([sys.executable, "-c", _SCRIPT, str(log)], stdout=subprocess.PIPE, stderr=follower,
+                            env=env)
     os.close(follower)
     chunks = []
     while True:
@@ -121,16 +129,16 @@ def _run(stderr_tty: bool) -> tuple[str, str]:
     return out, b"".join(chunks).decode(errors="replace")
 
 
-def test_100_step_isospectralize_in_a_terminal_and_in_a_log():
+def test_100_step_isospectralize_in_a_terminal_and_in_a_log(tmp_path):
     """A real pseudo-terminal gets a live bar, redrawn in place (carriage returns) up to 100/100; the same run
-    with stderr captured, as in CI logs, prints no bar at all."""
-    out, err = _run(stderr_tty=True)
-    assert "done 100" in out
+    with stderr captured in a file, as in CI logs, prints no bar at all."""
+    out, err = _run(tmp_path / "stderr.log")
+    assert "done 100" in out and "logged 100" in out
     assert "100/100" in err and "eig_error=" in err
     assert err.count("\r") >= 3, err
-    out, err = _run(stderr_tty=False)
-    assert "done 100" in out
-    assert "it/s" not in err and "step/s" not in err and "s/step]" not in err and "100/100" not in err
+    log = (tmp_path / "stderr.log").read_text()
+    assert "it/s" not in log and "step/s" not in log and "s/step]" not in log and "100/100" not in log, log
+    assert "isospectralize" not in log and "eig_error=" not in log, log
 
 
 def test_cli_demo_progress_option():

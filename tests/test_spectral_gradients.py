@@ -57,17 +57,24 @@ def _directional(loss, v, seed, h):
 H = 1e-6  # the icosphere's l = 3 eigenvalue splits 4 + 3 with a gap of 7e-3: truncation error ~ (h / gap)^2
 
 
-@pytest.mark.parametrize("name", ["icosphere", pytest.param("capsule", marks=pytest.mark.slow),
-                                  pytest.param("ellipsoid", marks=pytest.mark.slow)])
-def test_descriptor_gradients_exact_at_repeated_eigenvalues(name):
-    """All descriptors in one loss, every method, two directions. Measured (icosphere, per descriptor): 3e-10 ..
+@pytest.mark.parametrize("name, methods", [
+    ("icosphere", ("dense", "shift_invert")),  # two solvers, two different bases within each multiplet
+    # slow: the coupling terms are computed from (evals, evecs) whatever the solver (checked above on two bases),
+    # and LOBPCG's eigenpairs give exact gradients at complete clusters in the default suite at a smaller size
+    # (tests/test_eigsh.py::test_complete_cluster_k_gives_exact_gradients[lobpcg], icosphere(2))
+    pytest.param("icosphere", ("lobpcg",), marks=pytest.mark.slow),
+    pytest.param("capsule", METHODS, marks=pytest.mark.slow),
+    pytest.param("ellipsoid", METHODS, marks=pytest.mark.slow),
+], ids=["icosphere", "icosphere-lobpcg", "capsule", "ellipsoid"])
+def test_descriptor_gradients_exact_at_repeated_eigenvalues(name, methods):
+    """All descriptors in one loss, each method, two directions. Measured (icosphere, per descriptor): 3e-10 ..
     1e-7 with the coupling; 8e-5 .. 5e-1 without it (the plain rule within each multiplet)."""
     mesh, k = _mesh(name)
     terms = _terms(mesh)
     total = lambda ev, U, M: sum(f(ev, U, M) for f in terms.values())  # noqa: E731
     ref_loss = _loss(mesh, k, "shift_invert", total)
     fds = [_directional(ref_loss, mesh.vertices, s, H) for s in (0, 1)]
-    for method in METHODS:
+    for method in methods:
         g = jax.grad(_loss(mesh, k, method, total))(mesh.vertices)
         for d, fd in fds:
             np.testing.assert_allclose(float(jnp.vdot(g, d)), fd, rtol=1e-6, err_msg=f"{name} {method}")

@@ -10,6 +10,15 @@ read, lacks a key, has a leaf of another shape or dtype than recorded, fails its
 another mesh or other settings is never returned; :func:`preprocess` and :func:`load_operators` recompute it with
 a :class:`CacheWarning`.
 
+Finding hits without parsing. Beside the entries, a small index in ``cache_dir/files/`` maps a SHA-256 of a shape
+file's bytes (with the reader: kind, neighbourhood size, trimesh version) to its mesh digest; the process computing
+or finding an entry writes it. :func:`preprocess` hashes each file's bytes (milliseconds) and looks the entry up
+through the index; only files it does not know, or whose entry is missing or unsound, are handed to the workers,
+which parse them, check and compute. A warm cache is thus served without parsing a mesh or starting a worker, and
+on a cold one the parent only hashes and submits (it parsed every file before, which held the workers back). The
+index only shortcuts the look-up: the entry it leads to is checked in full (key, shapes, checksum) as always, and a
+missing or unreadable index file just sends the shape to a worker.
+
 Entries are ``.npz`` files; the pytree structure of the operators is stored as a small pickle (the arrays are
 plain ``.npy`` members, read with ``allow_pickle=False``), unpickled only after the checksum matched. A cache is
 trusted as any pickle is: do not read cache folders from untrusted sources.
@@ -401,6 +410,58 @@ def _read_shape(path: Path, kind: str, n_neighbors: int) -> tuple[str, Callable[
     return _digest_arrays(tm.vertices, tm.faces), lambda: from_trimesh(tm, dtype="float64")
 
 
+INDEX_DIR = "files"
+"""Subfolder of a cache holding the index from shape-file bytes to mesh digests."""
+
+
+def _file_fingerprint(path: Path, kind: str, n_neighbors: int) -> str:
+    """SHA-256 (hex) of a shape file's bytes and of how they are read (kind, neighbourhood size of a point cloud,
+    the trimesh version): equal fingerprints parse to the same shape."""
+    try:
+        data = path.read_bytes()
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        what = "point cloud" if kind == "points" else "mesh"
+        raise FileNotFoundError(f"no {what} file at {str(path)!r}") from None
+    reader = f"points:n_neighbors={int(n_neighbors)}" if kind == "points" else f"mesh:trimesh={trimesh.__version__}"
+    h = hashlib.sha256(f"jaxspectral-file:{FORMAT_VERSION}:{reader}:{len(data)}:".encode())
+    h.update(data)
+    return h.hexdigest()
+
+
+def _index_file(cache_dir: Path, fingerprint: str) -> Path:
+    return cache_dir / INDEX_DIR / f"{fingerprint[:40]}.json"
+
+
+def _index_lookup(cache_dir: Path, fingerprint: str) -> str | None:
+    """The mesh digest the index records for a file fingerprint, or None (no record, or an unusable one)."""
+    try:
+        rec = json.loads(_index_file(cache_dir, fingerprint).read_bytes())
+        if rec.get("format") == FORMAT_VERSION and rec.get("file") == fingerprint and isinstance(rec.get("mesh"), str):
+            return rec["mesh"]
+    except (OSError, ValueError, AttributeError):
+        pass
+    return None
+
+
+def _index_write(cache_dir: Path, fingerprint: str, digest: str) -> None:
+    """Record ``fingerprint -> digest`` (atomically; a failure to write only costs a later parse)."""
+    path = _index_file(cache_dir, fingerprint)
+    if _index_lookup(cache_dir, fingerprint) == digest:
+        return
+    payload = json.dumps({"format": FORMAT_VERSION, "file": fingerprint, "mesh": digest}, sort_keys=True).encode()
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(payload)
+        os.replace(tmp, path)
+    except OSError:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
 def _task(cache_dir: str, settings: OperatorSettings, name: str, source: str, kind: str, n_neighbors: int,
           recompute: bool, limit: bool) -> tuple[str, str, str | None, list[tuple[str, str]]]:
     """Preprocess one shape file (in a worker or in-process): (entry path, status, cache warning, mesh warnings)."""
@@ -411,9 +472,12 @@ def _task(cache_dir: str, settings: OperatorSettings, name: str, source: str, ki
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", MeshWarning)
         try:
+            before = _file_fingerprint(Path(source), kind, n_neighbors)
             digest, make_shape = _read_shape(Path(source), kind, n_neighbors)
             entry, status, message, _ = _cached(Path(cache_dir), settings, name, source, digest, make_shape,
                                                 recompute)
+            if _file_fingerprint(Path(source), kind, n_neighbors) == before:  # the bytes parsed are the bytes hashed
+                _index_write(Path(cache_dir), before, digest)
         except (MeshError, ValueError, TypeError) as err:  # name the file: workers' errors arrive out of order
             try:
                 named = type(err)(f"{source}: {err}")
@@ -597,21 +661,22 @@ def preprocess(
     bar = progress_bar(n, progress, desc="preprocess", unit="shape")
     with bar:
         todo = []
-        for i, rec in enumerate(records):  # hits are read here: a warm cache starts no worker
+        for i, rec in enumerate(records):  # known files' hits are read here: a warm cache starts no worker
             if recompute:
                 todo.append(i)
                 continue
-            digest, _ = _read_shape(rec.path, ds.kind, ds.n_neighbors)
-            path = cache_path(cache, digest, s)
-            try:
-                if path.exists():
-                    _read_entry(path, _entry_key(digest, s))
-                    out[i], status[i] = path, "hit"
-                    bar.update()
-                    continue
-            except _Corrupt:
-                pass  # the worker warns and recomputes
-            todo.append(i)
+            digest = _index_lookup(cache, _file_fingerprint(rec.path, ds.kind, ds.n_neighbors))
+            if digest is not None:  # the file's bytes were seen before: check its entry without parsing the file
+                path = cache_path(cache, digest, s)
+                try:
+                    if path.exists():
+                        _read_entry(path, _entry_key(digest, s))
+                        out[i], status[i] = path, "hit"
+                        bar.update()
+                        continue
+                except _Corrupt:
+                    pass  # the worker warns and recomputes
+            todo.append(i)  # unknown files (parsed by the worker, which finds hits too), missing or unsound entries
         args = [(str(cache), s, records[i].name, str(records[i].path), ds.kind, ds.n_neighbors, recompute)
                 for i in todo]
         if todo and engine == "serial":

@@ -393,6 +393,7 @@ def deep_match(
     layer: FmapLayer | None = None,
     refine: str | None = "zoomout",
     k_final: int = 50,
+    k_start: int | None = None,
     oversample: float = 1.2,
     p2p_from: str = "fmap",
     adapt_steps: int = 0,
@@ -409,15 +410,24 @@ def deep_match(
     L2-normalised features (``"features"``, its choice for non-isometric pairs); then ZoomOut to ``k_final``
     (``refine="zoomout"``, :func:`jaxspectral.zoomout` with ``oversample``), or none.
 
+    ZoomOut starts from the layer's ``k x k`` map (``p2p_from="fmap"``) or from the features' point map projected
+    on ``k`` functions (``"features"``); with ``k_start`` it starts from the point map (either) projected on the
+    first ``k_start`` functions, ``Phi_y^T M_y Phi_x[p2p_yx]``: the low frequencies of a map are the reliable ones,
+    and a small start lets ZoomOut rebuild the rest (cat -> lion, xyz inputs, a fresh width-64 network,
+    ``benchmarks/RESULTS.md``: geodesic error x1000 19.9 from ``k_start=10`` against 65.9 from the layer's 30 x 30
+    map).
+
     Returns
     -------
     MatchResult
         ``fmap_12`` the refined map (or the layer's), ``p2p_21`` (n_y,), ``fmap_fit`` / ``p2p_fit`` the layer's map
         and its point map, ``evals*`` / ``evecs*`` the operators' bases, ``descr1`` / ``descr2`` the learned
-        features, ``weights`` the layer's settings, ``timings`` seconds (``adapt``, ``features``, ``refine``,
-        ``total``).
+        features, ``weights`` the settings (the layer's, ``adapt_steps``, ``k_start``), ``timings`` seconds (``adapt``,
+        ``features``, ``refine``, ``total``).
     """
     _check_pair(x, y)
+    if k_start is not None and not 1 <= k_start <= min(x.ops.k, y.ops.k):
+        raise ValueError(f"k_start = {k_start} must be in [1, {min(x.ops.k, y.ops.k)}] (the operators' eigenpairs)")
     if refine not in ("zoomout", None):
         raise ValueError(f"unknown refine {refine!r}; expected 'zoomout' or None")
     if p2p_from not in ("fmap", "features"):
@@ -439,15 +449,16 @@ def deep_match(
     p2p_fit = jax.block_until_ready(p2p_fit)
     timings["features"] = time.perf_counter() - t0 - timings["adapt"]
     if refine == "zoomout":
-        k = C_xy.shape[1]
+        k = C_xy.shape[1] if k_start is None else int(k_start)
         if k_final < k:
-            raise ValueError(f"k_final = {k_final} is smaller than the layer's map size k = {k}")
+            raise ValueError(f"k_final = {k_final} is smaller than the start map size k = {k} (the layer's k or "
+                             "k_start)")
         if zoomout_k2(k_final, oversample) > min(x.ops.k, y.ops.k):
             raise ValueError(f"ZoomOut to k_final = {k_final} with oversample = {oversample} needs "
                              f"{zoomout_k2(k_final, oversample)} eigenpairs; the operators have {x.ops.k} and "
                              f"{y.ops.k}")
         C = C_xy  # square: zoomout pads it with zero rows when oversampling
-        if p2p_from == "features":  # start ZoomOut from the features' point map
+        if p2p_from == "features" or k_start is not None:  # start ZoomOut from the point map on k functions
             C = y.ops.evecs[:, :k].T @ (y.ops.mass[:, None] * x.ops.evecs[p2p_fit, :k])
         fmap, p2p = zoomout(C, x.ops.evecs, y.ops.evecs, _diag_mass(y.ops.mass), k_end=k_final, oversample=oversample,
                             nn_dtype=nn_dtype)
@@ -456,7 +467,8 @@ def deep_match(
         fmap, p2p = C_xy, p2p_fit
     timings["refine"] = time.perf_counter() - t0 - timings["adapt"] - timings["features"]
     timings["total"] = time.perf_counter() - t0
-    settings = {"k": layer.k, "lam": layer.lam, "mask": layer.mask, "gamma": layer.gamma, "adapt_steps": adapt_steps}
+    settings = {"k": layer.k, "lam": layer.lam, "mask": layer.mask, "gamma": layer.gamma, "adapt_steps": adapt_steps,
+                "k_start": k_start}
     return MatchResult(fmap, p2p, C_xy, p2p_fit, x.ops.evals, x.ops.evecs, y.ops.evals, y.ops.evecs, F, G, settings,
                        timings)
 
