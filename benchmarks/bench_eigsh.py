@@ -5,6 +5,7 @@ Usage::
     python benchmarks/bench_eigsh.py                       # lion (5k), cat (7k), cat sub1 (29k), sub2 (115k)
     python benchmarks/bench_eigsh.py --sizes cat --ks 100  # one cell
     python benchmarks/bench_eigsh.py --quick               # icosphere(3), k = 8, ~20 s
+    python benchmarks/bench_eigsh.py --breakdown --sizes cat --ks 100 200  # where the block solver's time goes
 
 float64 by default (``--float32`` for the LOBPCG methods only). Per (mesh, k) cell, interleaved in one
 :class:`_timing.Suite`:
@@ -548,6 +549,79 @@ def bench_vjp(sizes: list[str], k: int, methods: list[str], rounds: int, fd: boo
     return out
 
 
+# -- where the block solver's time goes -------------------------------------------------------------------------------
+
+
+def bench_breakdown(sizes: list[str], ks: list[int], reps: int) -> list[dict]:
+    """CPU time (``time.process_time``, best of ``reps``) of the CHOLMOD peer (``scipy_cholmod``, factorisation
+    included) and of the host block solver (:func:`jaxspectral._block_eigsh.block_shift_invert` for ``k + 1``
+    pairs, as ``eigsh`` calls it; factorisation included), with the solver's phases: the factorisation, the
+    inverse applications (``op``: solves and mass scaling), the Cholesky QR of the new blocks, the Rayleigh-Ritz
+    tests (``ritz``: probes, the final test and the Ritz vectors ``V S``), the purification and the rest (the
+    Gram-Schmidt products against the basis). CPU time, not wall time, so that a shared machine distorts less."""
+    import collections
+
+    import jaxspectral._block_eigsh as B
+
+    acc: dict[str, float] = collections.defaultdict(float)
+    originals = {}
+
+    def wrap(obj, name, label):
+        f = getattr(obj, name)
+        originals[(obj, name)] = f
+
+        def g(*a, **kw):
+            t = time.process_time()
+            try:
+                return f(*a, **kw)
+            finally:
+                acc[label] += time.process_time() - t
+
+        setattr(obj, name, g)
+
+    wrap(B._Space, "op", "op")
+    wrap(B, "_orthonormalize", "cholqr")
+    wrap(B, "_purify", "purify")
+    wrap(B, "_ritz", "ritz")
+    out = []
+    try:
+        for size in sizes:
+            label, V, F = load_size(size)
+            C, M = js.laplacian(js.Mesh(V, F), mass="lumped")
+            Cs, Ms = C.to_scipy().tocsr(), M.to_scipy().tocsr()
+            shift = float(js.default_shift(M, C))
+            for k in ks:
+                best: dict[str, float] = collections.defaultdict(lambda: float("inf"))
+                for _ in range(reps):
+                    t0 = time.process_time()
+                    f = factorize_spd((Cs - SIGMA * Ms).tocsr(), method="cholmod" if cholmod_available() else "auto")
+                    w, _ = sla.eigsh(Cs.tocsc(), k, M=Ms.tocsc(), sigma=SIGMA, OPinv=f.as_linear_operator())
+                    best["peer"] = min(best["peer"], time.process_time() - t0)
+                    acc.clear()
+                    t0 = time.process_time()
+                    f = factorize_spd((Cs - SIGMA * Ms).tocsr())
+                    acc["factor"] = time.process_time() - t0
+                    r = B.block_shift_invert(Cs, Ms, k + 1, SIGMA, res_shift=shift, tol=1e-10, factor=f)
+                    tot = time.process_time() - t0
+                    best["ours"] = min(best["ours"], tot)
+                    for a, b in acc.items():
+                        best[a] = min(best[a], b)
+                    best["rest"] = min(best["rest"], tot - sum(acc.values()))
+                ref = np.sort(w)
+                cell = {"mesh": label, "n_vertices": int(C.shape[0]), "k": k, "reps": reps,
+                        "cpu_s": dict(best), "ratio_ours_over_peer": best["ours"] / best["peer"],
+                        "solve_columns": r.applied, "cycles": r.restarts,
+                        "max_rel_eval_err": float(np.max(np.abs(r.evals[:k] - ref) / np.maximum(np.abs(ref), ref[1])))}
+                print(f"  {label} k={k}: ours / peer {cell['ratio_ours_over_peer']:.2f} (CPU s: "
+                      + ", ".join(f"{a} {b:.3f}" for a, b in best.items()) + f"); {r.applied} solve columns, "
+                      f"{r.restarts} cycles", flush=True)
+                out.append(cell)
+    finally:
+        for (obj, name), f in originals.items():
+            setattr(obj, name, f)
+    return out
+
+
 # -- main ------------------------------------------------------------------------------------------------------------
 
 
@@ -580,11 +654,22 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--vjp-k", type=int, default=50)
     ap.add_argument("--vjp-methods", nargs="+", default=VJP_METHODS)
     ap.add_argument("--no-fd", action="store_true", help="--vjp without the central-difference check")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="only the CPU-time breakdown of the block solver against the CHOLMOD peer (host, no JAX)")
+    ap.add_argument("--breakdown-reps", type=int, default=3)
     ap.add_argument("--mem-child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.mem_child:
         print("MEMJSON " + json.dumps(mem_child(json.loads(args.mem_child))), flush=True)
         return {}
+    if args.breakdown:
+        t0 = time.perf_counter()
+        cells = bench_breakdown(args.sizes or ["cat"], args.ks or [100, 200], args.breakdown_reps)
+        payload = {"command": "python benchmarks/bench_eigsh.py " + " ".join(sys.argv[1:] if argv is None else argv),
+                   "breakdown_cells": cells, "total_wall_s": time.perf_counter() - t0}
+        path = write_results(args.name or "eigsh_breakdown", payload, args.results_dir)
+        print(f"wrote {path}")
+        return payload
     if args.vjp:
         t0 = time.perf_counter()
         sizes = args.sizes or (["ico4"] if args.quick else ["cat", "sub1", "sub2"])

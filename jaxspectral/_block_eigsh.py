@@ -5,9 +5,21 @@ ARPACK (``method="arpack"``) applies the inverse one vector at a time and reorth
 (BLAS-2): on the cat subdivided twice (115k vertices, k = 100) its 255 single-vector solves take 2 s of a 19 s call
 (one core), the rest is its own dense work. Here the Krylov space is built a block of ``b`` vectors at a time: one
 multi-right-hand-side solve per block with the sparse Cholesky factor (CHOLMOD solves an 8-column block at 2.4x
-(cat) / 1.9x (115k) less time per column than one vector), block classical Gram-Schmidt with the DGKS second pass and
-a Cholesky QR (matrix-matrix products, BLAS-3), a Rayleigh-Ritz step on the projected matrix (which comes for free
-from the orthogonalisation coefficients) and a thick restart that keeps the ``k + guard`` best Ritz vectors.
+(cat) / 1.9x (115k) less time per column than one vector), block Gram-Schmidt and a Cholesky QR (matrix-matrix
+products, BLAS-3), a Rayleigh-Ritz step on the projected matrix (which comes for free from the orthogonalisation
+coefficients) and a thick restart that keeps the ``k + guard`` best Ritz vectors.
+
+Orthogonalisation. Block products of width 8 against the basis are bound by memory bandwidth (16 columns cost 1.2x
+8), so the cost is the number of reads of the basis. A first pass against the blocks the Krylov relation couples the
+new block to (the previous block and itself; the whole basis for a cycle's first block) removes the large
+components; one classical Gram-Schmidt pass against the whole basis follows, and a second one only when that pass
+cancelled more than the DGKS ratio (ARPACK's criterion; 22-35% of the blocks on the cat). Two full reads per block
+instead of four for classical Gram-Schmidt twice: the cat's block solver took 0.50 / 0.54x the CHOLMOD peer's CPU
+time at k = 100 / 200, against 0.93 / 0.98x.
+
+Convergence inside a cycle. The wanted pairs of a mesh converge in one cycle (cat: 384 / 624 basis columns at
+k = 100 / 200), so the cycle stops growing its basis once they have: cheap probes of the last wanted pairs at
+predicted basis sizes (:class:`_Probe`), then the full test.
 
 Krylov relation. A diagonal (lumped) mass ``D`` is folded into the coordinates (``u = D^{1/2} v``), so the operator
 ``D^{1/2} (C - sigma D)^{-1} D^{1/2}`` is symmetric and the products need no mass scaling; a general ``M`` keeps the
@@ -70,9 +82,13 @@ def block_params(nconv: int, n: int, guard: int | None = None, block: int | None
 
     Defaults (measured on the cat, k = 100 / 200, CPU time against ARPACK with the same factor, one BLAS thread,
     a shared machine): ``guard = max(8, nconv // 5)``, block 8, basis ``kept + growth * nconv`` (``growth =
-    2.5``). Blocks of 8 / 12 / 16 took 0.83 / 1.30 / 1.02x (k = 100) and 0.89 / 0.80 / 1.17x (k = 200) of ARPACK's
-    time: narrower blocks need fewer solves (k = 100, growth 2: 429 / 645 / 853 / 1125 columns at b = 4 / 8 / 16 /
-    32) but run their products at a lower rate.
+    2.5``; a cycle stops earlier when the wanted pairs have converged, see :class:`_Probe`).
+    Blocks of 8 / 12 / 16 took 0.83 / 1.30 / 1.02x (k = 100) and 0.89 / 0.80 / 1.17x (k = 200) of ARPACK's time
+    (before the one-full-pass orthogonalisation): narrower blocks need fewer solves (k = 100, growth 2: 429 / 645 /
+    853 / 1125 columns at b = 4 / 8 / 16 / 32) but run their products at a lower rate. The guard Ritz vectors also
+    deflate the exact VJP's projected CG. 25 of them at k = 50 (29k vertices, an HKS loss) took it from 24 to 17
+    iterations, but at 115k vertices the eigenpairs of that run left two of its 50 columns stalled above 1e-10
+    (300 iterations; 24 with the default guard), so the default stays.
     """
     guard = max(8, nconv // 5) if guard is None else int(guard)
     b = 8 if block is None else int(block)
@@ -217,6 +233,8 @@ def block_shift_invert(
         Cap on Rayleigh-Ritz cycles; the result then has ``converged=False``.
     seed : int
         Seed of the random start (deterministic).
+    growth : float
+        Basis size at which a cycle restarts, ``kept + growth * nconv`` (:func:`block_params`).
 
     Returns
     -------
@@ -244,22 +262,35 @@ def block_shift_invert(
     m_app, m_tot = 0, b  # columns with OP applied; columns in the basis
     applied = 0
     restarts = 0
-    reorth = 0
+    cycle_start = 0  # the first applied column of this cycle: its block couples to every kept Ritz vector
+    # the probes' row sample (a diagonal mass; sorted, so the gather reads the basis in order)
+    rows = np.sort(rng.choice(n, size=min(n, 4096), replace=False)) if space.diagonal and n > 8192 else None
     while True:
+        probe = _Probe(kept, nconv, b, tol)
+        ritz = None
         # expand: apply OP to the newest block, orthogonalise against the basis, append
         while m_app < mmax:
             lo, hi = m_app, m_tot
             W = space.op(V[:, lo:hi])
             applied += hi - lo
             Vb = V[:, :m_tot]
-            # classical block Gram-Schmidt, then Cholesky QR of the remainder, and a second pass on the normalised
-            # block unless the first cancelled little (||W|| / sigma_min(R) below _REORTH, the DGKS criterion that
-            # ARPACK uses). One pass alone leaves the block about that ratio (2.5-4 on meshes) times the basis's own
-            # loss of orthogonality from orthogonal, so the loss compounds: a factor 2 per block on a torus, whose
-            # restarts then stalled, and 7e-9 after one cycle on the cat when only every sixth block had two passes
+            # first pass: the blocks the Krylov relation couples the new one to in exact arithmetic (the previous
+            # block and this one; for the first block of a cycle, the whole basis: the kept Ritz vectors' arrow).
+            # It removes the large components (cat, k = 100: ||W|| drops 3-4x), so the second pass, classical
+            # Gram-Schmidt against the whole basis, cancels little; a third pass runs when it did cancel more than
+            # the DGKS ratio (ARPACK's criterion). One full read of the basis for each of the two products of the
+            # second pass instead of four for two full passes (block products of width 8 are bound by memory
+            # bandwidth: 16 columns cost 1.2x 8). One pass alone leaves the block about the cancellation ratio
+            # (2.5-4 on meshes) times the basis's own loss of orthogonality from orthogonal, so the loss compounds
+            loc = 0 if lo == cycle_start else lo - b
+            Vl = V[:, loc:hi]
+            H = np.zeros((m_tot, b))
+            H[loc:hi] = space.ip(Vl, W)
+            W -= Vl @ H[loc:hi]
             n0 = np.max(space.norms(W))
-            H = space.ip(Vb, W)
-            W -= Vb @ H
+            h = space.ip(Vb, W)
+            W -= Vb @ h
+            H += h
             Q, R = _orthonormalize(W, space, rng, Vb)
             if n0 > _REORTH * np.linalg.svd(R, compute_uv=False)[-1]:
                 h = space.ip(Vb, Q)
@@ -267,28 +298,26 @@ def block_shift_invert(
                 Q, R2 = _orthonormalize(Q, space, rng, Vb)
                 H += h @ R
                 R = R2 @ R
-                reorth += 1
             T[:m_tot, lo:hi] = H
             T[m_tot:m_tot + b, lo:hi] = R
             V[:, m_tot:m_tot + b] = Q
             m_app, m_tot = hi, m_tot + b
+            if m_app < mmax and probe.due(m_app):
+                # a convergence test inside the cycle (the basis stops growing once the wanted pairs have
+                # converged): first a probe of the last wanted Ritz pairs (which converge last), then, when they
+                # have, the test of all of them
+                if probe.update(m_app, _ritz(T, V, space, m_app, m_tot, probe.which(), sigma, res_shift,
+                                             rows)[3]):
+                    ritz = _ritz(T, V, space, m_app, m_tot, kept, sigma, res_shift)
+                    if np.all(ritz[3][:nconv] <= tol):
+                        break
+                    probe.widen(m_app, ritz[3][:nconv])  # other pairs lag: probe them all from now on
+                    ritz = None
         restarts += 1
         # Rayleigh-Ritz on the applied part
-        Tm = T[:m_app, :m_app]
-        theta, S = np.linalg.eigh(0.5 * (Tm + Tm.T))
-        order = np.argsort(theta)[::-1]
-        theta, S = theta[order[:kept]], S[:, order[:kept]]
-        lam = sigma + 1.0 / theta
-        Y = V[:, :m_app] @ S
+        theta, S, lam, res_p, Y, Blast = ritz or _ritz(T, V, space, m_app, m_tot, kept, sigma,
+                                                       res_shift)
         Vlast = V[:, m_app:m_tot]
-        Blast = T[m_app:m_tot, :m_app] @ S  # (b, kept): OP y_i - theta_i y_i = Vlast @ Blast[:, i]
-        # after purification (y' = OP y / theta) the residual is C y' - lambda M y' = (lambda - sigma)^2 M r with
-        # r = OP y - theta y = Vlast Blast s: its relative size, from the Gram matrix of M Vlast
-        MVl = space.mass_real(Vlast)
-        G2 = MVl.T @ MVl
-        mr = np.sqrt(np.maximum(np.einsum("ji,jk,ki->i", Blast, G2, Blast), 0.0))
-        my = np.linalg.norm(space.mass_real(Y), axis=0)
-        res_p = (lam - sigma) ** 2 * mr / ((np.abs(lam) + res_shift) * my)
         ok = res_p <= tol
         done = bool(np.all(ok[:nconv]))
         if done or restarts >= max_restarts:
@@ -303,11 +332,92 @@ def block_shift_invert(
         # thick restart: the kept Ritz vectors, then the last block (not yet applied)
         nb = m_tot - m_app
         V[:, kept:kept + nb] = Vlast
-        V[:, :kept] = Y
+        V[:, :kept] = Y[:, :kept]
         T[:] = 0.0
-        T[:kept, :kept] = np.diag(theta)
-        T[kept:kept + nb, :kept] = Blast
+        T[:kept, :kept] = np.diag(theta[:kept])
+        T[kept:kept + nb, :kept] = Blast[:, :kept]
         m_app, m_tot = kept, kept + nb
+        cycle_start = kept
+
+
+class _Probe:
+    """When to test convergence inside a cycle. A Rayleigh-Ritz test costs an eigendecomposition of the projected
+    matrix (0.03 / 0.07 s at 400 / 600 columns against about 0.01 s for one block's products on the cat), so it
+    runs at points predicted from the decay of the residual: from the first probe at ``kept + 1.5 nconv`` columns
+    on, the residual of the last ``b`` wanted pairs falls geometrically with the basis size (cat: a decade per 14
+    / 16 columns at k = 100 / 200, faster towards the end). The second probe comes two blocks after the first;
+    from then on the next one after 0.8 times the columns that the rate measured between the last two needs to
+    reach ``tol`` (at most ``nconv / 2``)."""
+
+    def __init__(self, kept: int, nconv: int, b: int, tol: float):
+        self.b, self.tol, self.nconv = b, tol, nconv
+        self.next = kept + int(1.5 * nconv)
+        self.hist: list[tuple[int, float]] = []
+        self.wide = False
+
+    def due(self, m: int) -> bool:
+        return m >= self.next
+
+    def which(self) -> tuple[int, int]:
+        """Index range (in the ordering of the largest ``theta`` first) of the probed pairs: the last ``b`` wanted
+        ones, or all of them after a full test found others unconverged."""
+        return (0 if self.wide else max(0, self.nconv - self.b), self.nconv)
+
+    def widen(self, m: int, res: np.ndarray) -> None:
+        """A full test at ``m`` columns failed with residuals ``res``: probe all wanted pairs, next when ``res``
+        predicts (a probe's row-sampled norms make it cheap whatever the number of pairs)."""
+        self.wide = True
+        self.update(m, res)
+
+    def update(self, m: int, res: np.ndarray) -> bool:
+        """Record the probe at ``m`` columns; True when the probed pairs have converged (then test them all)."""
+        r = float(np.max(res))
+        self.hist.append((m, r))
+        if r <= self.tol:
+            self.next = m + self.b
+            return True
+        if len(self.hist) == 1:  # a second probe two blocks on measures the rate
+            self.next = m + 2 * self.b
+            return False
+        (m1, r1), (m2, r2) = self.hist[-2:]
+        per_decade = (m2 - m1) / np.log10(r1 / r2) if r2 < r1 else 2.0 * (m2 - m1)
+        step = min(0.8 * per_decade * np.log10(r / self.tol), max(2 * self.b, self.nconv // 2))
+        self.next = m + self.b * max(1, int(round(step / self.b)))
+        return False
+
+
+def _ritz(T, V, space: _Space, m_app: int, m_tot: int, which, sigma: float, res_shift: float,
+          rows: np.ndarray | None = None):
+    """Rayleigh-Ritz on the ``m_app`` applied columns: the Ritz pairs of the largest ``theta``, largest first, and
+    their residual estimates after one more inverse step. ``which``: the number of pairs kept, or an index range
+    ``(i0, i1)`` of them (in that order). Returns ``(theta, S, lam, res, Y, Blast)``. ``rows``: a probe's row
+    sample; ``||M y||`` is then estimated from those rows of the Ritz vectors (``Y`` None), not from the whole
+    product ``V S``, a read of the basis (0.05 s per probe at 115k vertices): the estimate only decides when the
+    full test runs.
+
+    After purification (``y' = OP y / theta``) the residual is ``C y' - lambda M y' = (lambda - sigma)^2 M r``
+    with ``r = OP y - theta y = Vlast Blast s``: its relative size, from the Gram matrix of ``M Vlast``."""
+    i0, i1 = (0, which) if np.isscalar(which) else which
+    Tm = T[:m_app, :m_app]
+    if i1 - i0 > 16:  # many pairs: the full divide-and-conquer eigh is faster (cat, 624 columns: 45 against 73 ms)
+        theta, S = np.linalg.eigh(0.5 * (Tm + Tm.T))
+        theta, S = theta[m_app - i1:m_app - i0], S[:, m_app - i1:m_app - i0]
+    else:  # a probe of a few pairs: MRRR on the selected ones (0.03 s at 624 columns)
+        theta, S = scipy.linalg.eigh(0.5 * (Tm + Tm.T), subset_by_index=[m_app - i1, m_app - 1 - i0], driver="evr")
+    theta, S = theta[::-1].copy(), np.asfortranarray(S[:, ::-1])  # reversed strides would miss BLAS in V @ S
+    lam = sigma + 1.0 / theta
+    Blast = T[m_app:m_tot, :m_app] @ S  # (b, kept): OP y_i - theta_i y_i = Vlast @ Blast[:, i]
+    MVl = space.mass_real(V[:, m_app:m_tot])
+    G2 = MVl.T @ MVl
+    mr = np.sqrt(np.maximum(np.einsum("ji,jk,ki->i", Blast, G2, Blast), 0.0))
+    if rows is None:
+        Y = V[:, :m_app] @ S
+        my = np.linalg.norm(space.mass_real(Y), axis=0)
+    else:  # eigenvectors of mesh Laplacians are spread out: a row sample estimates the norm (diagonal mass)
+        Y = None
+        my = np.sqrt(V.shape[0] / rows.size) * np.linalg.norm((V[rows, :m_app] @ S) * space.sq[rows, None], axis=0)
+    res_p = (lam - sigma) ** 2 * mr / ((np.abs(lam) + res_shift) * my)
+    return theta, S, lam, res_p, Y, Blast
 
 
 def _purify(C, space: _Space, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

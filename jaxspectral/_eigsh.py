@@ -20,7 +20,7 @@ import scipy.sparse.linalg
 from jaxtyping import Array, Bool, Float, Int
 
 from ._block_eigsh import block_params, block_shift_invert
-from ._eigvjp import GradientWarning, attach_vjp, cut_cluster
+from ._eigvjp import GradientWarning, attach_vjp, cut_cluster, projected_cg_host
 from ._factor import factorize_spd
 from ._lobpcg import as_pytree_callable, block_size, lobpcg
 from ._sparse import SparsityPattern, SymmetricSparse
@@ -367,6 +367,49 @@ class HostFactorPreconditioner(eqx.Module):
     def __call__(self, R: Array) -> Array:
         p = self.prepare()
         return _host_shifted_solve((p.C, p.M, p.shift, p.key), R)
+
+    def projected_cg(self, evals: Array, evecs: Array, rhs: Array, tol: float, maxiter: int,
+                     deflation: Array | None = None) -> tuple[Array, Array, Array]:
+        """The exact VJP's projected CG preconditioned by this factor, run on the host in one callback
+        (:func:`jaxspectral._eigvjp.projected_cg_host`, float64): same arguments (``C``, ``M`` are this
+        preconditioner's) and returns ``(w, iterations, converged)`` as :func:`jaxspectral._eigvjp.projected_cg`."""
+        p = self.prepare()
+        out = (jax.ShapeDtypeStruct(rhs.shape, rhs.dtype), jax.ShapeDtypeStruct((), jnp.int32),
+               jax.ShapeDtypeStruct((rhs.shape[1],), jnp.bool_))
+        fn = functools.partial(_host_projected_cg, p.C.pattern, p.M.pattern, float(tol), int(maxiter))
+        args = (p.key, p.C.diag, p.C.offdiag, p.M.diag, p.M.offdiag, p.shift, evals, evecs, rhs)
+        if deflation is not None:
+            args = args + (deflation,)
+        return jax.pure_callback(fn, out, *args, vmap_method="sequential")
+
+
+def _host_projected_cg(cp, mp, tol, maxiter, key, cd, co, md, mo, shift, evals, evecs, rhs, deflation=None):
+    """Host side of :meth:`HostFactorPreconditioner.projected_cg`: the cached factor of ``C + shift M`` and CSR
+    copies of ``C`` and ``M`` (a diagonal ``M`` as a vector product)."""
+    factor, lock = _FACTORS.factor(cp, mp, key, cd, co, md, mo, shift)
+    Cs = _csr(cp, np.asarray(cd, np.float64), np.asarray(co, np.float64))
+    if mp.is_diagonal:
+        Ms = _Diagonal(np.asarray(md, np.float64))
+    else:
+        Ms = _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
+
+    def solve(R):
+        with lock:
+            return factor.solve(R)
+
+    w, it, conv = projected_cg_host(Cs, Ms, np.asarray(evals), np.asarray(evecs), np.asarray(rhs), solve, tol, maxiter,
+                                    None if deflation is None else np.asarray(deflation))
+    return w.astype(np.asarray(rhs).dtype), np.asarray(it, np.int32), np.asarray(conv)
+
+
+class _Diagonal:
+    """A diagonal matrix applied as ``d[:, None] * X``, without a sparse product."""
+
+    def __init__(self, d: np.ndarray):
+        self.d = d
+
+    def __matmul__(self, X: np.ndarray) -> np.ndarray:
+        return self.d[:, None] * X if X.ndim == 2 else self.d * X
 
 
 # -- checks ----------------------------------------------------------------------------------------------------------

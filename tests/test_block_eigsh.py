@@ -58,6 +58,19 @@ def test_host_solver_warm_start_needs_fewer_solves(torus):
     np.testing.assert_allclose(warm.evals[1:21], again.evals[1:21], rtol=1e-10)
 
 
+def test_host_solver_stops_the_cycle_at_convergence(torus):
+    """The convergence test inside a cycle: with room for a basis of 159 columns, the solver stops growing it
+    once the wanted pairs have converged (one cycle, fewer solves), with the same pairs."""
+    C, M = js.laplacian(torus)
+    Cs, Ms = C.to_scipy(), M.to_scipy()
+    s = float(default_shift(M, C))
+    ref = block_shift_invert(Cs, Ms, 21, -0.01, res_shift=s)
+    wide = block_shift_invert(Cs, Ms, 21, -0.01, res_shift=s, growth=6.0)
+    mmax = block_params(21, 360, growth=6.0)[2]
+    assert wide.converged and wide.restarts == 1 and wide.applied - 21 < mmax, (wide.applied, mmax)
+    np.testing.assert_allclose(wide.evals[1:21], ref.evals[1:21], rtol=1e-10)
+
+
 def test_eigsh_block_and_arpack_agree(torus):
     C, M = js.laplacian(torus)
     w, U, info = js.eigsh(C, M, 20, method="block", return_info=True)
@@ -103,6 +116,10 @@ def test_deflated_projected_cg_same_solution_fewer_iterations(small_torus):
     other, _, ok2 = deflated(rhs, jax.random.normal(jax.random.key(1), Z.shape, U.dtype))
     assert bool(jnp.all(ok2))
     np.testing.assert_allclose(np.asarray(other), np.asarray(plain), rtol=0, atol=1e-9 * float(jnp.abs(plain).max()))
+    # the host twin that the backward pass runs with a host factor (one callback): same iterations, same solution
+    host, it2, ok3 = jax.jit(lambda r, Z: prec.projected_cg(w, U, r, 1e-10, 300, Z))(rhs, Z)
+    assert bool(jnp.all(ok3)) and int(it2) == int(it1)
+    np.testing.assert_allclose(np.asarray(host), np.asarray(defl), rtol=0, atol=1e-9 * float(jnp.abs(plain).max()))
 
 
 @pytest.mark.slow  # ~9 s (two compiled gradients); the solver-independent VJP is checked in test_eigsh.py

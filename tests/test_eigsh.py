@@ -243,10 +243,11 @@ def test_iterative_exact_vjp_equals_dense(shared_data):
     root = shared_data / "isospectralization" / "round_cuber_1000"
     mesh = js.Mesh(np.loadtxt(root / "mesh.vert"), np.loadtxt(root / "mesh.triv", dtype=np.int64) - 1)
     grads = {}
-    for method in METHODS:
-        for vjp in ("exact", "truncated"):
-            _, heat_loss = _losses(mesh, 20, method, vjp=vjp)
-            grads[method, vjp] = np.asarray(jax.grad(heat_loss)(mesh.vertices))
+    # every gradient checked below (the block solver's truncated one would be compiled and never compared)
+    cases = [(m, v) for m in METHODS for v in ("exact", "truncated") if (m, v) != ("block", "truncated")]
+    for method, vjp in cases:
+        _, heat_loss = _losses(mesh, 20, method, vjp=vjp)
+        grads[method, vjp] = np.asarray(jax.grad(heat_loss)(mesh.vertices))
     ref = grads["dense", "exact"]
     scale = np.abs(ref).max()
     for method in ("block", "lobpcg"):
