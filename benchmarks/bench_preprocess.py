@@ -13,7 +13,8 @@ the same connectivity, so every worker compiles its programs once.
 For each engine the workers are started and warmed up first on ``2 x workers`` other copies (the ``startup_s``
 reported: spawning, importing jaxspectral, compiling, and those shapes), then the 20-mesh folder is preprocessed
 into an empty cache on the warm workers (``steady_s``), in ``--rounds`` rounds interleaved over the engines so
-that load from other processes hits every engine alike. Engines:
+that load from other processes hits every engine alike (the Dask cluster runs its rounds after the others, alone:
+while it is up it takes CPU from everything else). Engines:
 
 * ``process_1``, ``process_2``: :func:`worker_pool` of 1 / 2 spawned single-threaded processes (``executor=``);
 * ``dask_2``: ``distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True)``;
@@ -144,7 +145,43 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name:10s} startup (spawn, import, compile, {2 * w} shapes) {engines[name]['startup_s']:7.2f} s",
                   flush=True)
         cluster = client = None
+        t0 = time.perf_counter()
+        preprocess(write_copies(mesh, tmp / "warm_serial", 1, seed=300), tmp / "warm_cache_serial", k=k,
+                   engine="serial", progress=False)
+        engines["serial"] = {"workers": 1, "startup_s": time.perf_counter() - t0, "steady_s": []}
+        ctx["serial"] = {"engine": "serial"}
+        reference = None
+
+        def run_round(name: str, kw: dict, r: int) -> None:
+            nonlocal reference
+            cache = tmp / f"cache_{name}_{r}"
+            pids = engine_pids(kw)
+            me = [] if name == "serial" else [os.getpid()]
+            c0, p0, t0 = process_cpu(pids), process_cpu(me), time.perf_counter()
+            paths = preprocess(data, cache, k=k, progress=False, **kw)
+            dt = time.perf_counter() - t0
+            cpu, parent = process_cpu(pids) - c0, process_cpu(me) - p0
+            engines[name]["steady_s"].append(dt)
+            engines[name].setdefault("worker_cpu_s", []).append(cpu)
+            engines[name].setdefault("parent_cpu_s", []).append(parent)
+            got = leaves(paths)
+            if reference is None:
+                reference = got
+            engines[name]["identical"] = engines[name].get("identical", True) and identical(got, reference)
+            shutil.rmtree(cache)
+            print(f"  round {r}: {name:10s} {dt:7.2f} s ({count / dt:5.2f} shapes/s), worker CPU {cpu:6.2f} s "
+                  f"({cpu / dt:4.2f} cores busy), parent CPU {parent:5.2f} s", flush=True)
+
+        for r in range(rounds):
+            for name, kw in ctx.items():
+                run_round(name, kw, r)
+        for kw in ctx.values():
+            if "executor" in kw:
+                kw["executor"].shutdown()
         if not args.no_dask:
+            # after the pool rounds, not interleaved with them: a live LocalCluster (its scheduler runs in this
+            # process, its nannies and workers heartbeat) takes CPU from whatever else runs, which cost the
+            # two-worker pool ~0.1 of its speed-up when the rounds were interleaved (1.65x against 1.89x)
             import distributed
 
             t0 = time.perf_counter()
@@ -154,34 +191,12 @@ def main(argv: list[str] | None = None) -> int:
             preprocess(write_copies(mesh, tmp / "warm_dask", 4, seed=200), tmp / "warm_cache_dask", k=k,
                        engine="dask", client=client, progress=False)
             engines["dask_2"] = {"workers": 2, "startup_s": time.perf_counter() - t0, "steady_s": []}
-            ctx["dask_2"] = {"engine": "dask", "client": client}
             print(f"  {'dask_2':10s} startup (cluster, import, compile, 4 shapes)    "
                   f"{engines['dask_2']['startup_s']:7.2f} s", flush=True)
-        t0 = time.perf_counter()
-        preprocess(write_copies(mesh, tmp / "warm_serial", 1, seed=300), tmp / "warm_cache_serial", k=k,
-                   engine="serial", progress=False)
-        engines["serial"] = {"workers": 1, "startup_s": time.perf_counter() - t0, "steady_s": []}
-        ctx["serial"] = {"engine": "serial"}
-        reference = None
-        for r in range(rounds):
-            for name, kw in ctx.items():
-                cache = tmp / f"cache_{name}_{r}"
-                pids = engine_pids(kw)
-                me = [] if name == "serial" else [os.getpid()]
-                c0, p0, t0 = process_cpu(pids), process_cpu(me), time.perf_counter()
-                paths = preprocess(data, cache, k=k, progress=False, **kw)
-                dt = time.perf_counter() - t0
-                cpu, parent = process_cpu(pids) - c0, process_cpu(me) - p0
-                engines[name]["steady_s"].append(dt)
-                engines[name].setdefault("worker_cpu_s", []).append(cpu)
-                engines[name].setdefault("parent_cpu_s", []).append(parent)
-                got = leaves(paths)
-                if reference is None:
-                    reference = got
-                engines[name]["identical"] = engines[name].get("identical", True) and identical(got, reference)
-                shutil.rmtree(cache)
-                print(f"  round {r}: {name:10s} {dt:7.2f} s ({count / dt:5.2f} shapes/s), worker CPU {cpu:6.2f} s "
-                      f"({cpu / dt:4.2f} cores busy), parent CPU {parent:5.2f} s", flush=True)
+            for r in range(rounds):
+                run_round("dask_2", {"engine": "dask", "client": client}, r)
+            client.close()
+            cluster.close()
         for e in engines.values():
             e["median_s"] = statistics.median(e["steady_s"])
             e["cpu_per_shape_s"] = statistics.median(e["worker_cpu_s"]) / count
@@ -199,12 +214,6 @@ def main(argv: list[str] | None = None) -> int:
         load_end = os.getloadavg()
         print(f"# load average (1 min) {load_start[0]:.2f} at the start, {load_end[0]:.2f} at the end "
               f"({os.cpu_count()} cores): well above 0 means other jobs shared the cores", flush=True)
-        for kw in ctx.values():
-            if "executor" in kw:
-                kw["executor"].shutdown()
-        if client is not None:
-            client.close()
-            cluster.close()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     try:
