@@ -630,6 +630,15 @@ def point_cloud_triangulation(
         soup = np.asarray(triangles)
         if soup.ndim != 2 or soup.shape[1] != 3 or not np.issubdtype(soup.dtype, np.integer):
             raise MeshError(f"triangles must be an integer array of shape (t, 3); got {soup.dtype} {soup.shape}")
+        n = p.shape[0]
+        bad = np.flatnonzero(np.any((soup < 0) | (soup >= n), axis=1))
+        if bad.size:
+            raise MeshError(f"triangles: {bad.size} triangle(s) with a vertex index outside [0, {n}), e.g. "
+                            f"triangle {int(bad[0])} = {soup[bad[0]].tolist()}; indices are 0-based rows of points")
+        rep = np.flatnonzero((soup[:, 0] == soup[:, 1]) | (soup[:, 1] == soup[:, 2]) | (soup[:, 0] == soup[:, 2]))
+        if rep.size:
+            raise MeshError(f"triangles: {rep.size} triangle(s) repeat a vertex, e.g. triangle {int(rep[0])} = "
+                            f"{soup[rep[0]].tolist()}; drop them (a triangle needs three distinct points)")
         soup = np.array(soup, np.int32)
         soup.setflags(write=False)
         order = _lex_order(p)

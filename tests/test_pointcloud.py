@@ -240,6 +240,13 @@ def test_bad_input():
         jax.jit(lambda v: js.point_cloud_laplacian(v, n_neighbors=10)[0].diag)(jnp.asarray(p))
     with pytest.raises(js.MeshError, match="shape"):
         js.point_cloud_laplacian(p[:50], triangulation=tri)
+    soup = js.point_cloud_triangles(p, n_neighbors=10).copy()
+    soup[5, 1] = 100
+    with pytest.raises(js.MeshError, match=r"outside \[0, 100\).*triangle 5 ="):
+        js.point_cloud_laplacian(p, triangles=soup)
+    soup[5, 1] = soup[5, 0]
+    with pytest.raises(js.MeshError, match="repeat a vertex.*triangle 5 ="):
+        js.point_cloud_triangulation(p, triangles=soup)
 
 
 def test_planar_and_collinear_neighbourhoods():
