@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 # two test processes (pytest-xdist, in the test extras; work stealing balances the long tests): the suite takes
-# ~11-12 min on 2 cores
+# ~9-11 min on 2 cores
 PYTEST_ARGS ?= -n 2 --dist worksteal
 
 .PHONY: demo test lint bench venv clean oracle docs docs-check
