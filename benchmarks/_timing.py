@@ -166,6 +166,12 @@ def machine_info() -> dict[str, Any]:
     }
 
 
+def markdown_table(header: list[str], rows: list[list[str]]) -> str:
+    """A Markdown table with right-aligned columns (the layout of ``benchmarks/RESULTS.md``)."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---:" for _ in header) + "|"]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
+
+
 def write_results(name: str, payload: dict[str, Any], results_dir: str | os.PathLike | None = None) -> Path:
     """Write ``payload`` plus ``machine`` info and a UTC timestamp to ``<results_dir>/<name>.json``."""
     out_dir = Path(results_dir) if results_dir is not None else RESULTS_DIR

@@ -72,6 +72,7 @@ import numpy as np  # noqa: E402
 import scipy.sparse.linalg as sla  # noqa: E402
 import trimesh  # noqa: E402
 from _timing import Suite, ms, write_results  # noqa: E402
+from _timing import markdown_table as _table  # noqa: E402
 
 import jaxspectral as js  # noqa: E402
 from jaxspectral._factor import cholmod_available, factorize_spd  # noqa: E402
@@ -437,11 +438,6 @@ def bench_cell(size: str, label: str, mesh, C, M, k: int, methods: list[str], bu
 
 
 # -- tables ----------------------------------------------------------------------------------------------------------
-
-
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---:" for _ in header) + "|"]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
 SHORT = {"scipy_si": "SciPy SI", "scipy_cholmod": "SciPy+CHOLMOD", "scipy_lobpcg": "SciPy LOBPCG", "ours_auto": "auto",

@@ -58,6 +58,7 @@ import numpy as np  # noqa: E402
 import scipy.sparse.linalg as sla  # noqa: E402
 import trimesh  # noqa: E402
 from _timing import Suite, ms, write_results  # noqa: E402
+from _timing import markdown_table as _table  # noqa: E402
 
 import jaxspectral as js  # noqa: E402
 from jaxspectral._precond import FactorizedPreconditioner  # noqa: E402
@@ -292,11 +293,6 @@ def _check_default_preconditioner(out: dict, mesh, kk: int, loss_of, v) -> None:
     except Exception as e:  # recorded: a library limitation, worked around by passing P explicitly
         out["default_preconditioner_grad"] = f"{type(e).__name__}: {str(e).strip().splitlines()[-1][:300]}"
     print(f"    grad with the default LOBPCG preconditioner: {out['default_preconditioner_grad'][:160]}", flush=True)
-
-
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---:" for _ in header) + "|"]
-    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
 
 
 SHORT = {"dense_autodiff": "dense autodiff", "reference": "SciPy+analytic", "ours_si": "ours SI",

@@ -38,6 +38,7 @@ import numpy as np  # noqa: E402
 import robust_laplacian  # noqa: E402
 import trimesh  # noqa: E402
 from _timing import Suite, ms, write_results  # noqa: E402
+from _timing import markdown_table as _table  # noqa: E402
 
 import jaxspectral as js  # noqa: E402
 
@@ -141,12 +142,6 @@ def bench_size(label: str, V: np.ndarray, F: np.ndarray, repeat: int, min_time: 
         "timings": t,
         "ratios": ratios,
     }
-
-
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---:" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def tables(results: list[dict]) -> str:

@@ -41,6 +41,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import robust_laplacian  # noqa: E402
 from _timing import Suite, ms, write_results  # noqa: E402
+from _timing import markdown_table as _table  # noqa: E402
 
 import jaxspectral as js  # noqa: E402
 from jaxspectral._robust import _CACHE  # noqa: E402
@@ -133,12 +134,6 @@ def bench_size(label: str, V: np.ndarray, F: np.ndarray, repeat: int, min_time: 
         "timings": t,
         "ratios": ratios,
     }
-
-
-def _table(header: list[str], rows: list[list[str]]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---:" for _ in header) + "|"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def tables(results: list[dict]) -> str:
