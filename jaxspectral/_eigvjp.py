@@ -225,7 +225,7 @@ def projected_cg_host(
     U = np.asarray(evecs, np.float64)
     MU = np.asarray(M @ U)
 
-    def proj(x, cols):
+    def proj(x):
         return x - U @ (MU.T @ x)
 
     def op(x, cols):
@@ -239,7 +239,7 @@ def projected_cg_host(
     w = np.zeros_like(b)
     r = b.copy()
     if deflation is not None:
-        Z = proj(np.asarray(deflation, np.float64), None)
+        Z = proj(np.asarray(deflation, np.float64))
         CZ, MZ = np.asarray(C @ Z), np.asarray(M @ Z)
         zc, zm = Z.T @ CZ, Z.T @ MZ
         E = 0.5 * (zc + zc.T)[None] - evals[:, None, None] * (0.5 * (zm + zm.T))[None]
@@ -263,7 +263,7 @@ def projected_cg_host(
     cols = np.flatnonzero(np.linalg.norm(r, axis=0) > thresh)
     it = 0
     if cols.size:
-        z = proj(solve(np.ascontiguousarray(r[:, cols])), cols)
+        z = proj(solve(np.ascontiguousarray(r[:, cols])))
         p = z - deflate(z, cols)
         rz = np.einsum("ij,ij->j", r[:, cols], z)
     while cols.size and it < maxiter:
@@ -280,12 +280,12 @@ def projected_cg_host(
             cols, rc, p, rz = cols[active], rc[:, active], p[:, active], rz[active]
             if not cols.size:
                 break
-        z = proj(solve(np.ascontiguousarray(rc)), cols)
+        z = proj(solve(np.ascontiguousarray(rc)))
         rz_new = np.einsum("ij,ij->j", rc, z)
         beta = np.where(rz != 0, rz_new / np.where(rz != 0, rz, 1.0), 0.0)
         p = z - deflate(z, cols) + p * beta[None, :]
         rz = rz_new
-    return proj(w, None), it, np.linalg.norm(r, axis=0) <= thresh
+    return proj(w), it, np.linalg.norm(r, axis=0) <= thresh
 
 
 def _zero_cotangent(x: Any) -> Any:
