@@ -46,6 +46,7 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg
 import scipy.sparse
+from scipy.linalg.blas import dgemm
 
 from ._factor import HostFactor, factorize_spd
 
@@ -109,10 +110,24 @@ def _mass_mul(M):
     return lambda X: d[:, None] * X
 
 
+def _tn(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """``X^T Y`` for Fortran-ordered float64 blocks through BLAS directly: NumPy's ``X.T @ Y`` on a tall basis is
+    25-35% slower and does not use a second BLAS thread for this shape (115k x 376 against 8 columns: 63 / 34 ms
+    on 1 / 2 threads against 48 / 31 ms here)."""
+    return dgemm(1.0, X, Y, trans_a=1)
+
+
+def _sub_mul(W: np.ndarray, X: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """``W -= X h`` in place for a Fortran-ordered ``W`` (no temporary; 45 / 26 ms on 1 / 2 BLAS threads at
+    115k x 376 against 8 columns, where NumPy's ``W -= X @ h`` takes 70 ms on either)."""
+    return dgemm(-1.0, X, np.asfortranarray(h), 1.0, W, overwrite_c=True)
+
+
 class _Space:
     """Coordinates of the Krylov basis. A diagonal (lumped) mass ``M = D`` is folded in, ``u = D^{1/2} v``: the
     operator ``D^{1/2} (C - sigma D)^{-1} D^{1/2}`` is symmetric and the inner product Euclidean, so the
-    Gram-Schmidt products need no mass scaling. A general ``M`` keeps ``v`` and the ``M`` inner product."""
+    Gram-Schmidt products need no mass scaling. A general ``M`` keeps ``v`` and the ``M`` inner product. Blocks
+    are Fortran-ordered float64 arrays (the basis's column slices are)."""
 
     def __init__(self, M, factor: HostFactor):
         self.factor = factor
@@ -122,19 +137,21 @@ class _Space:
         self.sq = np.sqrt(d) if self.diagonal else None
 
     def op(self, U: np.ndarray) -> np.ndarray:
+        """The operator on the block ``U`` (n, b): a Fortran-ordered (n, b) array."""
+        X = self.factor.solve(np.ascontiguousarray(self.sq[:, None] * U if self.diagonal else self.mmul(U)))
+        W = np.empty(X.shape, order="F")
         if self.diagonal:
-            return self.sq[:, None] * self.factor.solve(np.ascontiguousarray(self.sq[:, None] * U))
-        return self.factor.solve(np.ascontiguousarray(self.mmul(U)))
+            np.multiply(self.sq[:, None], X, out=W)
+        else:
+            W[:] = X
+        return W
 
     def ip(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
         """``X^T M Y`` in real terms."""
-        return X.T @ Y if self.diagonal else X.T @ self.mmul(Y)
+        return _tn(X, Y) if self.diagonal else _tn(X, np.asfortranarray(self.mmul(Y)))
 
     def norms(self, X: np.ndarray) -> np.ndarray:
         return np.sqrt(np.einsum("ij,ij->j", X, X if self.diagonal else self.mmul(X)))
-
-    def real(self, U: np.ndarray) -> np.ndarray:
-        return U / self.sq[:, None] if self.diagonal else U
 
     def coords(self, X: np.ndarray) -> np.ndarray:
         return X * self.sq[:, None] if self.diagonal else X
@@ -161,7 +178,7 @@ def _orthonormalize(W: np.ndarray, space: _Space, rng: np.random.Generator, agai
             L = None
         if L is None or np.min(np.abs(np.diag(L))) < 1e-7 * np.sqrt(np.max(np.diag(G))):
             return _orthonormalize_robust(W, space, rng, against)
-        Q = Q @ np.linalg.inv(L).T  # a b x b triangle: its inverse is cheaper to apply than a triangular solve
+        Q = dgemm(1.0, Q, np.linalg.inv(L).T)  # a b x b triangle: its inverse is cheaper to apply than a solve
         R = L.T @ R
     return np.asfortranarray(Q), R
 
@@ -286,15 +303,15 @@ def block_shift_invert(
             Vl = V[:, loc:hi]
             H = np.zeros((m_tot, b))
             H[loc:hi] = space.ip(Vl, W)
-            W -= Vl @ H[loc:hi]
+            W = _sub_mul(W, Vl, H[loc:hi])
             n0 = np.max(space.norms(W))
             h = space.ip(Vb, W)
-            W -= Vb @ h
+            W = _sub_mul(W, Vb, h)
             H += h
             Q, R = _orthonormalize(W, space, rng, Vb)
             if n0 > _REORTH * np.linalg.svd(R, compute_uv=False)[-1]:
                 h = space.ip(Vb, Q)
-                Q -= Vb @ h
+                Q = _sub_mul(Q, Vb, h)
                 Q, R2 = _orthonormalize(Q, space, rng, Vb)
                 H += h @ R
                 R = R2 @ R
@@ -315,24 +332,22 @@ def block_shift_invert(
                     ritz = None
         restarts += 1
         # Rayleigh-Ritz on the applied part
-        theta, S, lam, res_p, Y, Blast = ritz or _ritz(T, V, space, m_app, m_tot, kept, sigma,
-                                                       res_shift)
-        Vlast = V[:, m_app:m_tot]
+        theta, S, lam, res_p, Blast = ritz or _ritz(T, V, space, m_app, m_tot, kept, sigma, res_shift)
         ok = res_p <= tol
         done = bool(np.all(ok[:nconv]))
+        # the Ritz vectors replace the first ``kept`` columns of the basis in place (row blocks), so no (n, kept)
+        # array is allocated: fresh memory is what a large solve pays most for after its products (115k vertices,
+        # k = 100: the first touch of the basis and of the final phase's temporaries cost 5-8 s of kernel time on
+        # the 2-core development VM, against 9 s of arithmetic)
+        _rotate(V, S, m_app, kept)
         if done or restarts >= max_restarts:
-            # one explicit inverse step and a Rayleigh-Ritz of (C, M) on the wanted vectors (the purification of
-            # ARPACK's mode 3, with a fresh solve instead of the Krylov relation, whose round-off, the solves' own,
-            # would stay in the residual: 2.6e-9 against 7e-11 on the cat at k = 100)
-            lam_p, Y_p = _purify(C, space, space.real(space.op(Y[:, :nconv])))
+            lam_p, Y = _finish(C, space, V, nconv, kept, m_tot)
             applied += nconv
             lam = np.concatenate([lam_p, lam[nconv:]])
-            Y = np.concatenate([Y_p, space.real(Y[:, nconv:])], axis=1)
             return BlockResult(lam, Y, res_p, restarts, applied, done)
         # thick restart: the kept Ritz vectors, then the last block (not yet applied)
         nb = m_tot - m_app
-        V[:, kept:kept + nb] = Vlast
-        V[:, :kept] = Y[:, :kept]
+        V[:, kept:kept + nb] = V[:, m_app:m_tot]
         T[:] = 0.0
         T[:kept, :kept] = np.diag(theta[:kept])
         T[kept:kept + nb, :kept] = Blast[:, :kept]
@@ -390,10 +405,10 @@ def _ritz(T, V, space: _Space, m_app: int, m_tot: int, which, sigma: float, res_
           rows: np.ndarray | None = None):
     """Rayleigh-Ritz on the ``m_app`` applied columns: the Ritz pairs of the largest ``theta``, largest first, and
     their residual estimates after one more inverse step. ``which``: the number of pairs kept, or an index range
-    ``(i0, i1)`` of them (in that order). Returns ``(theta, S, lam, res, Y, Blast)``. ``rows``: a probe's row
-    sample; ``||M y||`` is then estimated from those rows of the Ritz vectors (``Y`` None), not from the whole
-    product ``V S``, a read of the basis (0.05 s per probe at 115k vertices): the estimate only decides when the
-    full test runs.
+    ``(i0, i1)`` of them (in that order). Returns ``(theta, S, lam, res, Blast)``; the Ritz vectors are ``V S``
+    (:func:`_rotate` forms them in place). ``||M y||`` comes from the product ``V S`` in row blocks (no (n, p)
+    array), or, for a probe (``rows``: a row sample), from those rows only (a read of the basis costs 0.05 s per
+    probe at 115k vertices; the estimate only decides when the full test runs).
 
     After purification (``y' = OP y / theta``) the residual is ``C y' - lambda M y' = (lambda - sigma)^2 M r``
     with ``r = OP y - theta y = Vlast Blast s``: its relative size, from the Gram matrix of ``M Vlast``."""
@@ -410,23 +425,91 @@ def _ritz(T, V, space: _Space, m_app: int, m_tot: int, which, sigma: float, res_
     MVl = space.mass_real(V[:, m_app:m_tot])
     G2 = MVl.T @ MVl
     mr = np.sqrt(np.maximum(np.einsum("ji,jk,ki->i", Blast, G2, Blast), 0.0))
-    if rows is None:
-        Y = V[:, :m_app] @ S
-        my = np.linalg.norm(space.mass_real(Y), axis=0)
-    else:  # eigenvectors of mesh Laplacians are spread out: a row sample estimates the norm (diagonal mass)
-        Y = None
+    if rows is not None:  # eigenvectors of mesh Laplacians are spread out: a row sample estimates the norm
         my = np.sqrt(V.shape[0] / rows.size) * np.linalg.norm((V[rows, :m_app] @ S) * space.sq[rows, None], axis=0)
+    elif space.diagonal:
+        sq2 = np.zeros(S.shape[1])
+        for lo in range(0, V.shape[0], _ROWS):
+            Yc = V[lo:lo + _ROWS, :m_app] @ S
+            Yc *= space.sq[lo:lo + _ROWS, None]
+            sq2 += np.einsum("ij,ij->j", Yc, Yc)
+        my = np.sqrt(sq2)
+    else:
+        my = np.linalg.norm(space.mass_real(V[:, :m_app] @ S), axis=0)
     res_p = (lam - sigma) ** 2 * mr / ((np.abs(lam) + res_shift) * my)
-    return theta, S, lam, res_p, Y, Blast
+    return theta, S, lam, res_p, Blast
 
 
-def _purify(C, space: _Space, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rayleigh-Ritz of the pencil ``(C, M)`` on ``Y`` (the Ritz vectors after one inverse step, which damps the
-    high-frequency round-off that ``C`` amplifies in the residual); ascending values, ``M``-orthonormal vectors."""
-    A = Y.T @ (C @ Y)
-    B = Y.T @ space.mmul(Y)
-    w, S = scipy.linalg.eigh(0.5 * (A + A.T), 0.5 * (B + B.T))
-    return w, Y @ S
+_ROWS = 2048  # row block of the in-place products: (2048 x 400) float64 is 6.5 MB, within the L2 + L3 budget
+
+
+def _rotate(V: np.ndarray, S: np.ndarray, m: int, p: int) -> None:
+    """``V[:, :p] = V[:, :m] @ S[:, :p]`` in place, one row block at a time (each block's rows are read before
+    they are written)."""
+    Sp = np.asfortranarray(S[:, :p])
+    for lo in range(0, V.shape[0], _ROWS):
+        V[lo:lo + _ROWS, :p] = V[lo:lo + _ROWS, :m] @ Sp
+
+
+def _as_rows(V: np.ndarray, c0: int, c: int) -> np.ndarray:
+    """The memory of columns ``c0 : c0 + c`` of the Fortran-ordered basis ``V`` as a C-ordered (n, c) scratch
+    array (the same bytes, other indexing)."""
+    return V[:, c0:c0 + c].reshape(-1, order="F").reshape(V.shape[0], c)
+
+
+def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) -> tuple[np.ndarray, np.ndarray]:
+    """The last step on the Ritz vectors in ``V[:, :kept]`` (coordinates): one explicit inverse step and a
+    Rayleigh-Ritz of ``(C, M)`` on the ``nconv`` wanted ones (the purification of ARPACK's mode 3, with a fresh
+    solve instead of the Krylov relation, whose round-off, the solves' own, would stay in the residual: 2.6e-9
+    against 7e-11 on the cat at k = 100; the inverse step damps the high-frequency round-off that ``C``
+    amplifies in the residual). Returns the ascending values (nconv,) and the ``M``-orthonormal real vectors
+    (n, kept) as a new C-ordered array: the purified ones, then the guard Ritz vectors.
+
+    The solves run on column groups of at most ``_GROUP``; each group's right-hand side lives in the basis's
+    free columns ``kept : m_tot`` and its result in the wanted vectors' own columns once they are read, so the
+    only new (n, *) arrays are the result and the factor's workspace for one group (115k vertices, k = 100: peak
+    memory 640 MiB with one 101-column solve, 917 MiB with (n, nconv) temporaries)."""
+    n = V.shape[0]
+    sq = space.sq
+    groups = [(c0, min(_GROUP, nconv - c0)) for c0 in range(0, nconv, _GROUP)]
+    inplace = m_tot - kept >= _GROUP
+    X = []  # the inverse-step vectors (real), one C-ordered (n, w) array per group
+    for c0, w in groups:
+        U = V[:, c0:c0 + w]
+        if inplace:
+            rhs = _as_rows(V, kept, w)
+            if space.diagonal:
+                for lo in range(0, n, _ROWS):
+                    np.multiply(sq[lo:lo + _ROWS, None], U[lo:lo + _ROWS], out=rhs[lo:lo + _ROWS])
+            else:
+                rhs[:] = space.mmul(U)
+            Xg = _as_rows(V, c0, w)  # the group's own columns, read by now
+            space.factor.solve(rhs, out=Xg)  # y' = (C - sigma M)^{-1} M y
+        else:  # too few free columns (a warm start that converged at once): new arrays
+            Xg = space.factor.solve(np.ascontiguousarray(space.mass_real(U)))
+        X.append(Xg)
+    # Rayleigh-Ritz of (C, M) on X, block by block: no further (n, nconv) arrays
+    A = np.empty((nconv, nconv))
+    Bm = np.empty((nconv, nconv))
+    for (c0, w), Xg in zip(groups, X, strict=True):
+        CX = C @ Xg
+        MX = (sq * sq)[:, None] * Xg if space.diagonal else space.mmul(Xg)
+        for (r0, v), Xr in zip(groups, X, strict=True):
+            A[r0:r0 + v, c0:c0 + w] = Xr.T @ CX
+            Bm[r0:r0 + v, c0:c0 + w] = Xr.T @ MX
+    w_, S = scipy.linalg.eigh(0.5 * (A + A.T), 0.5 * (Bm + Bm.T))
+    out = np.empty((n, kept))
+    for lo in range(0, n, _ROWS):
+        acc = out[lo:lo + _ROWS, :nconv]
+        acc[:] = 0.0
+        for (c0, w), Xg in zip(groups, X, strict=True):
+            acc += Xg[lo:lo + _ROWS] @ S[c0:c0 + w]
+        guard = V[lo:lo + _ROWS, nconv:kept]
+        out[lo:lo + _ROWS, nconv:] = guard / sq[lo:lo + _ROWS, None] if space.diagonal else guard
+    return w_, out
+
+
+_GROUP = 32  # columns per solve of the last step
 
 
 def _dense(C, M, kept, sigma, res_shift) -> BlockResult:

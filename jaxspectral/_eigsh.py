@@ -124,10 +124,29 @@ def _fix_signs(evecs: Array, xp: ModuleType = jnp) -> Array:
     column's largest magnitude is positive. The tolerance makes the choice stable across solvers on symmetric
     shapes, where the largest magnitude is attained at mirror vertices with opposite signs. ``xp``: ``jax.numpy``
     or ``numpy``."""
+    return evecs * _signs(evecs, xp)[None, :]
+
+
+def _signs(evecs: Array, xp: ModuleType = jnp) -> Array:
+    """The column signs (+-1) of :func:`_fix_signs`."""
     a = xp.abs(evecs)
     idx = xp.argmax(a >= (1.0 - 1e-3) * xp.max(a, axis=0, keepdims=True), axis=0)
     s = xp.sign(evecs[idx, xp.arange(evecs.shape[1])])
-    return evecs * xp.where(s == 0, 1.0, s)[None, :]
+    return xp.where(s == 0, 1.0, s)
+
+
+def _host_residuals(C: scipy.sparse.csr_matrix, M: scipy.sparse.csr_matrix, evals: np.ndarray, Y: np.ndarray,
+                    shift: float, group: int = 32) -> np.ndarray:
+    """:func:`relative_residuals` on the host (float64), ``group`` columns at a time (no (n, k) temporaries)."""
+    out = np.empty(Y.shape[1])
+    for c0 in range(0, Y.shape[1], group):
+        Yc = np.ascontiguousarray(Y[:, c0:c0 + group], dtype=np.float64)
+        lam = np.asarray(evals[c0:c0 + group], np.float64)
+        MY = M @ Yc
+        R = C @ Yc
+        R -= MY * lam[None, :]
+        out[c0:c0 + group] = np.linalg.norm(R, axis=0) / ((np.abs(lam) + shift) * np.linalg.norm(MY, axis=0))
+    return out
 
 
 # -- dense --------------------------------------------------------------------------------------------------------
@@ -241,12 +260,20 @@ def _host_block(cp, mp, k, kept, sigma, tol, guard, cd, co, md, mo, neg_sigma, r
         r = block_shift_invert(Cs, Ms, nconv, sigma, res_shift=float(res_shift), tol=tol, guard=guard,
                                x0=None if x0 is None else np.asarray(x0, np.float64), factor=factor)
     dtype = np.asarray(cd).dtype
-    block = np.zeros((cp.n, kept), dtype)
-    m = min(kept, r.evecs.shape[1])
-    block[:, :m] = r.evecs[:, :m]
+    if r.evecs.shape[1] == kept and dtype == np.float64:
+        block = r.evecs  # a new C-ordered array already: no (n, kept) copy
+    else:
+        block = np.zeros((cp.n, kept), dtype)
+        m = min(kept, r.evecs.shape[1])
+        block[:, :m] = r.evecs[:, :m]
+    # the sign convention and the residuals of the returned vectors here, not in the program: on the 115k-vertex
+    # cat (k = 100) the program's (n, k) buffers for them cost 2.7 s of first-touch page faults per call on the
+    # 2-core development VM, the host's column groups no new (n, k) array
+    block[:, :k] *= _signs(block[:, :k], np)[None, :]
+    evals = r.evals[:k].astype(dtype)
+    res = _host_residuals(Cs, Ms, evals, block[:, :k], float(res_shift)).astype(dtype)
     nxt = np.asarray(r.evals[k] if nconv > k else np.nan, dtype)
-    return (r.evals[:k].astype(dtype), block, nxt, key, np.asarray(r.restarts, np.int32),
-            np.asarray(r.converged))
+    return (evals, block, res, nxt, key, np.asarray(r.restarts, np.int32), np.asarray(r.converged))
 
 
 def _block_solve(C, M, k, sigma, tol, guard, res_shift, x0):
@@ -254,15 +281,15 @@ def _block_solve(C, M, k, sigma, tol, guard, res_shift, x0):
     dtype = C.dtype
     kept = min(block_params(k + 1 if k + 1 < n else k, n, guard)[0], n)
     out = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, kept), dtype),
-           jax.ShapeDtypeStruct((), dtype), jax.ShapeDtypeStruct((20,), jnp.uint8),
+           jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((), dtype), jax.ShapeDtypeStruct((20,), jnp.uint8),
            jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((), jnp.bool_))
     fn = functools.partial(_host_block, C.pattern, M.pattern, k, kept, sigma, tol, guard)
     neg_sigma = jnp.asarray(-sigma, dtype)
     args = (C.diag, C.offdiag, M.diag, M.offdiag, neg_sigma, jnp.asarray(res_shift, dtype))
     if x0 is not None:
         args = args + (jax.lax.stop_gradient(jnp.asarray(x0, dtype)),)
-    evals, block, nxt, key, restarts, ok = jax.pure_callback(fn, out, *args, vmap_method="sequential")
-    return evals, block, nxt, key, restarts, ok, neg_sigma
+    evals, block, res, nxt, key, restarts, ok = jax.pure_callback(fn, out, *args, vmap_method="sequential")
+    return evals, block, res, nxt, key, restarts, ok, neg_sigma
 
 
 class _FactorCache:
@@ -636,9 +663,9 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
         next_eval = w_all[k]
         vjp_prec, aux = "dense", (w_all, U_all)
     elif chosen == "block":
-        evals, block, next_eval, key, iterations, ok, neg_sigma = _block_solve(Cs, Ms, k, sigma, tol / 10, guard,
-                                                                               shift, x0)
-        evecs = block[:, :k]
+        evals, block, residuals, next_eval, key, iterations, ok, neg_sigma = _block_solve(
+            Cs, Ms, k, sigma, tol / 10, guard, shift, x0)
+        evecs = block[:, :k]  # signs fixed and residuals computed on the host
         # the backward pass solves with the forward's factor of C - sigma M (the cache holds it under ``key``) and
         # deflates the guard Ritz vectors
         vjp_prec, aux = _apply_preconditioner, HostFactorPreconditioner(Cs, Ms, neg_sigma, key)
@@ -671,13 +698,12 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
             next_eval = jnp.asarray(jnp.nan, dtype)
         vjp_prec, aux = _apply_preconditioner, preconditioner
         deflation = block[:, k:] if block.shape[1] > k else None
-    evecs = _fix_signs(evecs)
+    if chosen != "block":
+        evecs = _fix_signs(evecs)
+        residuals = relative_residuals(Cs, Ms, evals, evecs, shift)
     if block is None:
         block = evecs
-    elif chosen == "block":
-        block = jnp.concatenate([evecs, block[:, k:]], axis=1)
     block = jax.lax.stop_gradient(block)
-    residuals = relative_residuals(Cs, Ms, evals, evecs, shift)
     # dense eigh and ARPACK shift-invert (run to machine precision, raising itself if it does not converge) are
     # not iterated to ``tol``: their residual floor grows with n (1.1e-9 at 115k vertices), so only non-finite
     # output counts as failure; ``info.residuals`` reports the attained accuracy

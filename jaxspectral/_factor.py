@@ -60,19 +60,29 @@ class HostFactor:
         self._impl = impl
         _LIVE.add(self)
 
-    def solve(self, b: np.ndarray) -> np.ndarray:
-        """``A^{-1} b`` for ``b`` of shape (n,) or (n, r); returns float64 of the same shape."""
+    def solve(self, b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """``A^{-1} b`` for ``b`` of shape (n,) or (n, r); returns float64 of the same shape.
+
+        ``out``: a C-ordered, writable float64 array of ``b``'s shape that receives the result (and is returned);
+        it must not overlap ``b``. Large solves reuse memory this way instead of allocating their result."""
         b = np.asarray(b, dtype=np.float64)
         if b.shape[0] != self.n:
             raise ValueError(f"right-hand side has {b.shape[0]} rows; the factor is {self.n} x {self.n}")
+        if out is not None and not (out.shape == b.shape and out.dtype == np.float64 and out.flags.c_contiguous
+                                    and out.flags.writeable):
+            raise ValueError(f"out must be a writable C-ordered float64 array of shape {b.shape}")
         if self.kind == "cholmod":
             if not (b.flags.c_contiguous and b.flags.writeable):  # the binding takes writable C-ordered arrays
                 b = np.array(b, order="C")
-            x = np.empty_like(b)
+            x = np.empty_like(b) if out is None else out
             if b.size:
                 self._impl.solve(b, x)
             return x
-        return self._impl.solve(b)
+        x = self._impl.solve(b)
+        if out is None:
+            return x
+        out[...] = x
+        return out
 
     def as_linear_operator(self) -> scipy.sparse.linalg.LinearOperator:
         """``A^{-1}`` as a SciPy ``LinearOperator`` (e.g. ``OPinv`` of ``scipy.sparse.linalg.eigsh``)."""

@@ -147,3 +147,33 @@ def test_host_shift_invert_matches_arpack(torus):
     np.testing.assert_allclose(w[1:], wa[1:], rtol=1e-10)
     with pytest.raises(ValueError, match="sigma must be negative"):
         host_shift_invert(C.to_scipy(), M.to_scipy(), 20, 0.5)
+
+
+def test_last_step_layouts_agree(torus, monkeypatch):
+    """The last step's solves in the basis's free columns (column groups) and in new arrays (no free columns)
+    give the same pairs; the in-place Ritz rotation equals the product it replaces."""
+    import jaxspectral._block_eigsh as B
+
+    C, M = js.laplacian(torus, mass="lumped")
+    Cs, Ms = C.to_scipy().tocsr(), M.to_scipy().tocsr()
+    shift = float(js.default_shift(M, C))
+    ref = B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=shift)
+    monkeypatch.setattr(B, "_GROUP", 7)  # several groups, one of them narrower
+    grouped = B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=shift)
+    monkeypatch.setattr(B, "_GROUP", 10**6)  # never enough free columns: new arrays
+    fresh = B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=shift)
+    for r in (grouped, fresh):
+        np.testing.assert_allclose(r.evals, ref.evals, rtol=1e-12, atol=1e-12)
+        Y = r.evecs[:, :21]
+        res = np.linalg.norm(Cs @ Y - (Ms @ Y) * r.evals[:21], axis=0) / (r.evals[:21] + shift)
+        assert np.max(res / np.linalg.norm(Ms @ Y, axis=0)) < 1e-9
+        np.testing.assert_allclose(Y.T @ Ms @ Y, np.eye(21), atol=1e-12)
+    rng = np.random.default_rng(0)
+    V = np.asfortranarray(rng.standard_normal((5000, 40)))
+    S = rng.standard_normal((30, 12))
+    want = V[:, :30] @ S
+    B._rotate(V, S, 30, 12)
+    np.testing.assert_allclose(V[:, :12], want, rtol=1e-12, atol=1e-12)
+    R = B._as_rows(V, 12, 3)
+    R[:] = 1.5
+    assert R.flags.c_contiguous and np.all(V[:, 12:15] == 1.5)

@@ -63,3 +63,18 @@ def test_shift_invert_same_with_either_factor(monkeypatch):
     lu = js.spectrum(mesh, 12, method="shift_invert")[0]
     assert kinds == ["superlu"]  # the callback ran again, on the fallback factor
     np.testing.assert_allclose(np.asarray(lu), np.asarray(ref), rtol=1e-10, atol=1e-10)
+
+
+def test_solve_into_out():
+    A = scipy.sparse.csr_matrix(scipy.sparse.diags([4.0, 5.0, 6.0]) + 0.5 * scipy.sparse.eye(3, k=1)
+                                + 0.5 * scipy.sparse.eye(3, k=-1))
+    b = np.arange(6.0).reshape(3, 2)
+    for method in ("cholmod", "superlu"):
+        if method == "cholmod" and not _factor.cholmod_available():
+            continue
+        f = _factor.factorize_spd(A, method=method)
+        out = np.empty((3, 2))
+        assert f.solve(b, out=out) is out
+        np.testing.assert_allclose(A @ out, b, atol=1e-12)
+        with pytest.raises(ValueError, match="C-ordered float64"):
+            f.solve(b, out=np.empty((3, 2), order="F"))
