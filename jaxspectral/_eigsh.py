@@ -420,9 +420,9 @@ def _host_projected_cg(cp, mp, tol, maxiter, key, cd, co, md, mo, shift, evals, 
     else:
         Ms = _csr(mp, np.asarray(md, np.float64), np.asarray(mo, np.float64))
 
-    def solve(R):
+    def solve(R, out=None):
         with lock:
-            return factor.solve(R)
+            return factor.solve(R, out=out)
 
     w, it, conv = projected_cg_host(Cs, Ms, np.asarray(evals), np.asarray(evecs), np.asarray(rhs), solve, tol, maxiter,
                                     None if deflation is None else np.asarray(deflation))

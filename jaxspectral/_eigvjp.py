@@ -77,6 +77,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ._host_cg import projected_cg_host
 from ._sparse import SymmetricSparse
 
 __all__ = [
@@ -200,92 +201,6 @@ def projected_cg(
 
     w, r, _, _, _, it = jax.lax.while_loop(cond, body, (w, r, p, z, rz, jnp.asarray(0)))
     return proj(w), it, jnp.linalg.norm(r, axis=0) <= thresh
-
-
-def projected_cg_host(
-    C: Any,
-    M: Any,
-    evals: np.ndarray,
-    evecs: np.ndarray,
-    rhs: np.ndarray,
-    solve: Callable[[np.ndarray], np.ndarray],
-    tol: float,
-    maxiter: int,
-    deflation: np.ndarray | None = None,
-) -> tuple[np.ndarray, int, np.ndarray]:
-    """NumPy twin of :func:`projected_cg` (the same iteration, float64) for a host preconditioner ``solve``.
-
-    ``C``, ``M``: SciPy sparse matrices (or anything with ``@``); ``solve(R)``: ``(C + s M)^{-1} R`` on (n, c)
-    blocks. Run inside one host callback, the whole solve avoids a device round trip per iteration, applies the
-    stiffness as a CSR product (cat, 50 columns: 1.7 ms against 5.5 ms for the pattern's ``segment_sum``), and
-    stops iterating on converged columns (their solves leave the block), which :func:`projected_cg`, a fixed-shape
-    ``while_loop``, cannot. Same returns: ``w`` (n, k), the iteration count and the converged mask (k,).
-    """
-    evals = np.asarray(evals, np.float64)
-    U = np.asarray(evecs, np.float64)
-    MU = np.asarray(M @ U)
-
-    def proj(x):
-        return x - U @ (MU.T @ x)
-
-    def op(x, cols):
-        return C @ x - (M @ x) * evals[None, cols]
-
-    b = np.asarray(rhs, np.float64)
-    k = b.shape[1]
-    bnorm = np.linalg.norm(b, axis=0)
-    thresh = tol * np.where(bnorm > 0, bnorm, 1.0)
-    live = bnorm > 0
-    w = np.zeros_like(b)
-    r = b.copy()
-    if deflation is not None:
-        Z = proj(np.asarray(deflation, np.float64))
-        CZ, MZ = np.asarray(C @ Z), np.asarray(M @ Z)
-        zc, zm = Z.T @ CZ, Z.T @ MZ
-        E = 0.5 * (zc + zc.T)[None] - evals[:, None, None] * (0.5 * (zm + zm.T))[None]
-        E = np.where(live[:, None, None], E, np.eye(Z.shape[1])[None])
-        E_inv = np.linalg.inv(E)
-
-        def galerkin(y, cols):
-            return Z @ np.einsum("kgh,hk->gk", E_inv[cols], y)
-
-        def deflate(z, cols):
-            return galerkin(CZ.T @ z - (MZ.T @ z) * evals[None, cols], cols)
-
-        allc = np.arange(k)
-        w = galerkin(Z.T @ b, allc)
-        r = b - op(w, allc)
-        r[:, ~live] = 0.0
-    else:
-        def deflate(z, cols):
-            return 0.0
-
-    cols = np.flatnonzero(np.linalg.norm(r, axis=0) > thresh)
-    it = 0
-    if cols.size:
-        z = proj(solve(np.ascontiguousarray(r[:, cols])))
-        p = z - deflate(z, cols)
-        rz = np.einsum("ij,ij->j", r[:, cols], z)
-    while cols.size and it < maxiter:
-        rc = r[:, cols]
-        ap = op(p, cols)
-        pap = np.einsum("ij,ij->j", p, ap)
-        alpha = np.where(pap > 0, rz / np.where(pap > 0, pap, 1.0), 0.0)
-        w[:, cols] += p * alpha[None, :]
-        rc = rc - ap * alpha[None, :]
-        r[:, cols] = rc
-        it += 1
-        active = np.linalg.norm(rc, axis=0) > thresh[cols]
-        if not active.all():  # converged columns leave the block
-            cols, rc, p, rz = cols[active], rc[:, active], p[:, active], rz[active]
-            if not cols.size:
-                break
-        z = proj(solve(np.ascontiguousarray(rc)))
-        rz_new = np.einsum("ij,ij->j", rc, z)
-        beta = np.where(rz != 0, rz_new / np.where(rz != 0, rz, 1.0), 0.0)
-        p = z - deflate(z, cols) + p * beta[None, :]
-        rz = rz_new
-    return proj(w), it, np.linalg.norm(r, axis=0) <= thresh
 
 
 def _zero_cotangent(x: Any) -> Any:

@@ -120,6 +120,13 @@ def test_deflated_projected_cg_same_solution_fewer_iterations(small_torus):
     host, it2, ok3 = jax.jit(lambda r, Z: prec.projected_cg(w, U, r, 1e-10, 300, Z))(rhs, Z)
     assert bool(jnp.all(ok3)) and int(it2) == int(it1)
     np.testing.assert_allclose(np.asarray(host), np.asarray(defl), rtol=0, atol=1e-9 * float(jnp.abs(plain).max()))
+    # undeflated, with a zero right-hand side (a cut cluster's column): the host twin equals the JAX loop
+    rhs0 = rhs.at[:, 3].set(0.0)
+    plain0, _, _ = jax.jit(lambda r: projected_cg(C, M, w, U, r, prec, 1e-10, 300))(rhs0)
+    host0, _, ok4 = jax.jit(lambda r: prec.projected_cg(w, U, r, 1e-10, 300))(rhs0)
+    assert bool(jnp.all(ok4)) and float(jnp.abs(host0[:, 3]).max()) == 0.0
+    np.testing.assert_allclose(np.asarray(host0), np.asarray(plain0), rtol=0,
+                               atol=1e-9 * float(jnp.abs(plain).max()))
 
 
 @pytest.mark.slow  # ~9 s (two compiled gradients); the solver-independent VJP is checked in test_eigsh.py

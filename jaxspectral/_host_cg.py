@@ -1,0 +1,221 @@
+"""The exact eigenvector VJP's projected, preconditioned CG on the host: NumPy / SciPy, float64, preallocated blocks.
+
+The NumPy twin of :func:`jaxspectral._eigvjp.projected_cg` (the same iteration; see that module for the system it
+solves), run inside one host callback on the CPU paths that have a host factor of ``C + s M``. Every block the
+iteration touches per step (the iterate, residual, direction, preconditioned residual, the operator's product and
+one scratch) lives in six (n, k) buffers allocated once: products write into them (CSR products through SciPy's
+``csr_matvecs`` kernel, the projections and deflations as in-place GEMM updates, the solves into a given output),
+so an iteration allocates no (n, c) array. Converged columns leave the block: the buffers are then read as
+narrower (n, c') arrays.
+
+Why: at 115k vertices (k = 50, an HKS loss) the allocating version spent 2.5-4.2 of its 8-9.5 s in the kernel,
+faulting in fresh pages for its (n, c) temporaries (above glibc's mmap threshold every one of them is a new
+mapping), on the 2-core development VM where a first touch costs up to ~10 ms per MB.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import scipy.sparse
+from scipy.linalg.blas import dgemm
+
+try:  # SciPy's CSR times dense-block kernel, accumulating into a given output (public since SciPy 0.x, unexported)
+    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
+except ImportError:  # pragma: no cover - a SciPy without it falls back to allocating products
+    _csr_matvecs = None
+
+__all__ = ["projected_cg_host"]
+
+
+def _matmul_into(A: Any, x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``out = A @ x`` for C-ordered float64 ``x``, ``out`` (n, c): a diagonal (an object with a vector ``d``), a
+    SciPy CSR matrix (into ``out``, no temporary) or anything with ``@``."""
+    d = getattr(A, "d", None)
+    if d is not None:
+        return np.multiply(d[:, None], x, out=out)
+    if _csr_matvecs is not None and scipy.sparse.isspmatrix_csr(A) and A.dtype == np.float64:
+        out[...] = 0.0
+        _csr_matvecs(A.shape[0], A.shape[1], x.shape[1], A.indptr, A.indices, A.data, x.ravel(), out.ravel())
+        return out
+    out[...] = A @ x
+    return out
+
+
+def _sub_left(x: np.ndarray, B: np.ndarray, s: np.ndarray) -> None:
+    """``x -= B @ s`` in place for C-ordered ``x`` (n, c) and ``B`` (n, m), ``s`` (m, c): one GEMM on the
+    transposed (Fortran) views, no (n, c) temporary."""
+    out = dgemm(-1.0, np.asfortranarray(s), B.T, 1.0, x.T, trans_a=1, overwrite_c=True)
+    if not np.shares_memory(out, x):  # the wrapper copied (it does not for a C-ordered float64 x)
+        x.T[...] = out
+
+
+class _Blocks:
+    """Six (n, k) buffers read as C-ordered (n, c) arrays for the current number ``c`` of live columns."""
+
+    def __init__(self, n: int, k: int):
+        self.n = n
+        self.flat = [np.empty(n * k) for _ in range(6)]
+        self.c = k
+
+    def view(self, i: int, c: int | None = None) -> np.ndarray:
+        c = self.c if c is None else c
+        return self.flat[i][: self.n * c].reshape(self.n, c)
+
+    def keep(self, active: np.ndarray, slots: tuple[int, ...]) -> None:
+        """Keep only the ``active`` columns of the buffers ``slots``: each is gathered into one of the other
+        (free) buffers, which then takes its slot (no temporary)."""
+        idx = np.flatnonzero(active)
+        c2 = idx.size
+        free = [i for i in range(len(self.flat)) if i not in slots]
+        for i, j in zip(slots, free, strict=False):
+            np.take(self.view(i), idx, axis=1, out=self.view(j, c2))
+            self.flat[i], self.flat[j] = self.flat[j], self.flat[i]
+        self.c = c2
+
+
+def projected_cg_host(
+    C: Any,
+    M: Any,
+    evals: np.ndarray,
+    evecs: np.ndarray,
+    rhs: np.ndarray,
+    solve: Callable[..., np.ndarray],
+    tol: float,
+    maxiter: int,
+    deflation: np.ndarray | None = None,
+) -> tuple[np.ndarray, int, np.ndarray]:
+    """NumPy twin of :func:`jaxspectral._eigvjp.projected_cg` (the same iteration, float64) for a host
+    preconditioner.
+
+    Parameters
+    ----------
+    C, M : SciPy sparse matrices (n, n), or a diagonal ``M`` as an object with a vector attribute ``d``
+        Stiffness and mass.
+    evals : (k,) array
+        The eigenvalues ``lambda_i`` of the shifted systems ``(C - lambda_i M) w_i = rhs_i``.
+    evecs : (n, k) array
+        ``Phi`` (``M``-orthonormal): the iterates stay in ``{w : Phi^T M w = 0}``.
+    rhs : (n, k) array
+        Right-hand sides (in the range of the projection's transpose).
+    solve : callable
+        ``solve(R, out=None)``: ``(C + s M)^{-1} R`` for a C-ordered (n, c) float64 block, written into ``out``
+        when given (see :meth:`jaxspectral._factor.HostFactor.solve`).
+    tol : float
+        Relative residual per column.
+    maxiter : int
+        Iteration cap.
+    deflation : (n, g) array, optional
+        Next Ritz vectors; the directions are kept A-orthogonal to them (deflated CG).
+
+    Returns
+    -------
+    w : (n, k) float64
+        The solutions, projected.
+    iterations : int
+    converged : (k,) bool
+    """
+    evals = np.asarray(evals, np.float64)
+    U = np.ascontiguousarray(evecs, np.float64)
+    n, k = U.shape
+    MU = np.ascontiguousarray(_matmul_into(M, U, np.empty_like(U)))
+
+    def proj(x):  # x -= U (MU^T x), in place
+        _sub_left(x, U, MU.T @ x)
+        return x
+
+    B = _Blocks(n, k)
+    W, R, P, Z, AP, T = range(6)
+
+    def op(x, lam, out):  # out = C x - (M x) diag(lam)
+        _matmul_into(C, x, out)
+        tmp = _matmul_into(M, x, B.view(T))
+        tmp *= lam[None, :]
+        out -= tmp
+        return out
+
+    b = np.asarray(rhs, np.float64)
+    bnorm = np.linalg.norm(b, axis=0)
+    thresh = tol * np.where(bnorm > 0, bnorm, 1.0)
+    live = bnorm > 0
+    w_out = np.zeros((n, k))
+    rnorm = bnorm.copy()
+    r = B.view(R)
+    r[...] = b
+    w = B.view(W)
+    w[...] = 0.0
+    if deflation is not None:
+        Zd = np.ascontiguousarray(deflation, np.float64)
+        Zd = proj(Zd.copy())
+        CZ = np.ascontiguousarray(C @ Zd)
+        MZ = np.ascontiguousarray(M @ Zd)
+        zc, zm = Zd.T @ CZ, Zd.T @ MZ
+        E = 0.5 * (zc + zc.T)[None] - evals[:, None, None] * (0.5 * (zm + zm.T))[None]
+        E = np.where(live[:, None, None], E, np.eye(Zd.shape[1])[None])
+        E_inv = np.linalg.inv(E)
+
+        def coef(y, cols):  # E_i^{-1} y_i per column i, y (g, c)
+            return np.einsum("kgh,hk->gk", E_inv[cols], y)
+
+        def deflate_from(x, z, cols):  # x -= Z E_i^{-1} Z^T A_i z_i: the A_i-orthogonal projection of z on span(Z)
+            _sub_left(x, Zd, coef(CZ.T @ z - (MZ.T @ z) * evals[None, cols], cols))
+
+        allc = np.arange(k)
+        _sub_left(w, Zd, -coef(Zd.T @ b, allc))  # w = Z E^{-1} Z^T b
+        r -= op(w, evals, B.view(AP))
+        r[:, ~live] = 0.0
+        rnorm = np.linalg.norm(r, axis=0)
+    else:
+        def deflate_from(x, z, cols):
+            return None
+
+    cols = np.arange(k)
+    it = 0
+    active = rnorm > thresh
+    if not active.all():
+        w_out[:, ~active] = w[:, ~active]
+        B.keep(active, (W, R))
+        cols = cols[active]
+    if cols.size:
+        r, z = B.view(R), B.view(Z)
+        proj(solve(r, out=z))
+        p = B.view(P)
+        p[...] = z
+        deflate_from(p, z, cols)
+        rz = np.einsum("ij,ij->j", r, z)
+    going = np.ones(cols.size, bool)  # columns of the block still iterating
+    while cols.size and it < maxiter:
+        w, r, p, ap, tmp = B.view(W), B.view(R), B.view(P), B.view(AP), B.view(T)
+        lam = evals[cols]
+        op(p, lam, ap)
+        pap = np.einsum("ij,ij->j", p, ap)
+        alpha = np.where(going & (pap > 0), rz / np.where(pap > 0, pap, 1.0), 0.0)
+        w += np.multiply(p, alpha[None, :], out=tmp)
+        r -= np.multiply(ap, alpha[None, :], out=tmp)
+        it += 1
+        rn = np.sqrt(np.einsum("ij,ij->j", r, r))
+        rnorm[cols[going]] = rn[going]  # converged columns kept in the block do not move (alpha = beta = 0)
+        going &= rn > thresh[cols]
+        if not going.any():
+            break
+        done = ~going
+        if done.sum() >= max(1, cols.size // 8):
+            # converged columns leave the block once there are enough of them to pay for the gathers (a solve
+            # costs ~5 ms per column at 115k vertices, the three gathers ~60 ms)
+            w_out[:, cols[done]] = w[:, done]
+            B.keep(going, (W, R, P))
+            cols, rz, going = cols[going], rz[going], going[going]
+            w, r, p = B.view(W), B.view(R), B.view(P)
+        z = B.view(Z)
+        proj(solve(r, out=z))
+        rz_new = np.einsum("ij,ij->j", r, z)
+        beta = np.where(going & (rz != 0), rz_new / np.where(rz != 0, rz, 1.0), 0.0)
+        p *= beta[None, :]
+        p += z
+        deflate_from(p, z, cols)
+        rz = rz_new
+    if cols.size:
+        w_out[:, cols] = B.view(W)
+    return proj(w_out), it, rnorm <= thresh
