@@ -19,6 +19,8 @@ Reference weights (each total is a weighted sum; every weight is a keyword of :f
 
 from __future__ import annotations
 
+import functools
+import math
 from typing import Literal
 
 import jax
@@ -158,18 +160,107 @@ def coupling_loss(
     """ULRSSM's coupling of the functional map and the features' soft point map:
     ``||C_xy - Phi_y^T M_y P_yx Phi_x||^2 + ||C_yx - Phi_x^T M_x P_xy Phi_y||^2`` with ``P`` from
     :func:`soft_correspondence` (Cao et al. 2023, ``models/fmnet_model.py``; geomfum's
-    ``FmapDescriptorsSupervisionLoss``)."""
+    ``FmapDescriptorsSupervisionLoss``).
+
+    With both maps and a Python-number ``temperature`` that the dtype allows (float32: about ``>= 0.031``, default 0.07;
+    float64: about ``>= 0.0038``), both soft maps come from one exponential of the (n_y, n_x) similarities shifted by
+    ``1 / temperature`` and a custom VJP: neither softmax nor its transpose is materialised, forward or backward.
+    Otherwise (an array temperature, a smaller one) two :func:`jax.nn.softmax`. The same values to rounding."""
     k = C_xy.shape[1]
     if C_yx is None:
         P_yx = soft_correspondence(feat_x, feat_y, basis_x.mass, temperature)
         return jnp.sum((C_xy - project_features(P_yx @ basis_x.evecs[:, :k], basis_y, C_xy.shape[0])) ** 2)
-    # both directions from one similarity matrix (n_y, n_x): P_yx normalises its rows, P_xy = its column softmax^T
-    # (the same values as two soft_correspondence calls, at half the GEMMs forward and backward)
-    logits = _l2_normalize(feat_y) @ _l2_normalize(feat_x).T / temperature
-    P_yx = jax.nn.softmax(logits, axis=1, where=(basis_x.mass > 0)[None, :])
-    P_xy_t = jax.nn.softmax(logits, axis=0, where=(basis_y.mass > 0)[:, None])  # (n_y, n_x) = P_xy^T
-    out = jnp.sum((C_xy - project_features(P_yx @ basis_x.evecs[:, :k], basis_y, C_xy.shape[0])) ** 2)
-    return out + jnp.sum((C_yx - project_features(P_xy_t.T @ basis_y.evecs[:, : C_yx.shape[1]], basis_x, k)) ** 2)
+    ky = C_yx.shape[1]
+    feat_x, feat_y = _after_maps(feat_x, feat_y, C_xy, C_yx)
+    shift = _fixed_shift(temperature, feat_x.dtype)
+    if shift is not None:
+        # both soft maps from one exponential of the similarities, never normalised as (n_y, n_x) matrices
+        q_y = _l2_normalize(feat_y) / temperature
+        O_yx, O_xy = _soft_map_products(q_y, _l2_normalize(feat_x), basis_x.evecs[:, :k], basis_y.evecs[:, :ky],
+                                        basis_y.mass > 0, basis_x.mass > 0, shift)
+    else:
+        # both directions from one similarity matrix (n_y, n_x): P_yx normalises its rows, P_xy = its column
+        # softmax^T (the same values as two soft_correspondence calls, at half the GEMMs forward and backward)
+        logits = _l2_normalize(feat_y) @ _l2_normalize(feat_x).T / temperature
+        P_yx = jax.nn.softmax(logits, axis=1, where=(basis_x.mass > 0)[None, :])
+        P_xy_t = jax.nn.softmax(logits, axis=0, where=(basis_y.mass > 0)[:, None])  # (n_y, n_x) = P_xy^T
+        O_yx, O_xy = P_yx @ basis_x.evecs[:, :k], P_xy_t.T @ basis_y.evecs[:, :ky]
+    out = jnp.sum((C_xy - project_features(O_yx, basis_y, C_xy.shape[0])) ** 2)
+    return out + jnp.sum((C_yx - project_features(O_xy, basis_x, k)) ** 2)
+
+
+def _after_maps(feat_x: Array, feat_y: Array, C_xy: Array, C_yx: Array) -> tuple[Array, Array]:
+    """The features, unchanged, but data-dependent on the maps, so that XLA starts the similarity GEMM after the
+    map layer's solve instead of beside it.
+
+    On XLA CPU the layer's batched LAPACK call (``getrf``) runs on an intra-op pool thread and waits for its batch
+    tasks; started beside the (n_y, n_x) GEMM it kept one of two threads blocked until the GEMM and the exponential
+    after it were done (a profile of ``train_step`` on 7207 + 5000 vertices: 345 ms for 60 LUs of 30 x 30, 0.5 ms
+    alone). ``f + 0 * c`` is ``f`` bit for bit for finite ``c`` (XLA does not fold a float ``x * 0``); a non-finite
+    map makes the loss non-finite either way. The maps' cotangent gains ``0 * sum(features' cotangent)``: zero, but it
+    also orders the layer's backward triangular solves after the similarity's backward GEMMs."""
+    dep = jnp.zeros((), C_xy.dtype) * (C_xy[0, 0] + C_yx[0, 0])
+    return feat_x + dep.astype(feat_x.dtype), feat_y + dep.astype(feat_y.dtype)
+
+
+#: the fixed shift of :func:`_soft_map_products` keeps every exponential >= exp(-_SHIFT_RANGE * log(1 / tiny))
+_SHIFT_RANGE = 0.75
+
+
+def _fixed_shift(temperature, dtype) -> float | None:
+    """``1 / temperature`` when one shift serves both softmaxes of L2-normalised similarities, else ``None``.
+
+    The logits ``<f_y, f_x> / temperature`` of unit vectors lie in ``[-1 / t, 1 / t]``, so ``exp(logit - 1 / t)``
+    lies in ``[exp(-2 / t), 1]``: no overflow, and no underflow or subnormal as long as ``2 / t`` stays well inside
+    the dtype's exponent range (float32: ``t >= 0.0305``; float64: ``t >= 0.00376``). Shifting by the row or column
+    maximum instead (:func:`jax.nn.softmax`) gives the same softmaxes to rounding but a different exponential per
+    axis. ``None`` for a traced temperature or one too small for the dtype."""
+    if isinstance(temperature, bool) or not isinstance(temperature, int | float) or not temperature > 0:
+        return None
+    bound = -_SHIFT_RANGE * math.log(float(jnp.finfo(dtype).tiny))
+    return 1.0 / temperature if 2.0 / temperature <= bound else None
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(6,))
+def _soft_map_products(q_y, k_x, v_x, v_y, mask_y, mask_x, shift):
+    """``(P_yx @ v_x, P_xy @ v_y)`` with ``P_yx`` the row softmax and ``P_xy^T`` the column softmax of the
+    similarities ``S = q_y k_x^T`` (n_y, n_x), both from the one array ``E = exp(S - shift)`` (zero where
+    ``mask_y`` or ``mask_x`` is False): ``P_yx @ v_x = (E v_x) / (E 1)``, ``P_xy @ v_y = (E^T v_y) / (E^T 1)``.
+    Rows of padded vertices are zero. ``shift`` bounds ``S`` from above (:func:`_fixed_shift`)."""
+    return _soft_map_products_fwd(q_y, k_x, v_x, v_y, mask_y, mask_x, shift)[0]
+
+
+def _ones_column(a: Array) -> Array:
+    return jnp.concatenate([a, jnp.ones((a.shape[0], 1), a.dtype)], axis=1)
+
+
+def _soft_map_products_fwd(q_y, k_x, v_x, v_y, mask_y, mask_x, shift):
+    s = q_y @ k_x.T
+    e = jnp.where(mask_y[:, None] & mask_x[None, :], jnp.exp(s - jnp.asarray(shift, s.dtype)), jnp.zeros((), s.dtype))
+    u = e @ _ones_column(v_x)  # (n_y, k_x + 1): E v_x and the row sums
+    w = e.T @ _ones_column(v_y)  # (n_x, k_y + 1): E^T v_y and the column sums
+    one = jnp.ones((), s.dtype)
+    r = jnp.where(u[:, -1] > 0, u[:, -1], one)  # padded rows and columns have zero sums (and zero products)
+    c = jnp.where(w[:, -1] > 0, w[:, -1], one)
+    o_yx, o_xy = u[:, :-1] / r[:, None], w[:, :-1] / c[:, None]
+    return (o_yx, o_xy), (q_y, k_x, v_x, v_y, e, r, c, o_yx, o_xy)
+
+
+def _soft_map_products_bwd(shift, res, cot):
+    """With ``a = g_yx / r``, ``b = rowsum(g_yx * o_yx) / r`` (and ``a'``, ``b'`` of the other direction):
+    ``dE[y, x] = a_y . v_x - b_y + a'_x . v_y - b'_x``, one GEMM of rank ``k_x + k_y + 2``; ``dS = E * dE``."""
+    q_y, k_x, v_x, v_y, e, r, c, o_yx, o_xy = res
+    g_yx, g_xy = cot
+    a_y, a_x = g_yx / r[:, None], g_xy / c[:, None]
+    b_y = jnp.sum(g_yx * o_yx, axis=1, keepdims=True) / r[:, None]
+    b_x = jnp.sum(g_xy * o_xy, axis=1, keepdims=True) / c[:, None]
+    left = jnp.concatenate([a_y, -b_y, _ones_column(v_y)], axis=1)  # (n_y, k_x + k_y + 2)
+    right = jnp.concatenate([_ones_column(v_x), a_x, -b_x], axis=1)  # (n_x, k_x + k_y + 2)
+    ds = e * (left @ right.T)
+    return ds @ k_x, ds.T @ q_y, e.T @ a_y, e @ a_x, None, None
+
+
+_soft_map_products.defvjp(_soft_map_products_fwd, _soft_map_products_bwd)
 
 
 def ground_truth_fmap(
