@@ -42,7 +42,9 @@ max(|ref_i|, ref_1)``, ``ref_1`` the first non-zero eigenvalue), M-orthonormalit
 relative residual :func:`jaxspectral.relative_residuals` (the formula of ``info.residuals``).
 
 Peak memory (``--mem-k``, default 100): each method once more in a fresh subprocess; it reports ``ru_maxrss`` of
-the child and the peak RSS sampled every 2 ms during the call (psutil) minus the RSS just before it. The dense
+the child and the peak RSS sampled every 2 ms during the call (psutil) minus the RSS just before it; with
+``--mem-warm`` the measured call is the second one in that process (the first compiles ours), so the figure is the
+solve's own memory, not the compiler's. The dense
 solver (``method="dense"``, all pairs, O(n^3)) runs only there, once, for ``n <= --dense-max-n``.
 Results: ``benchmarks/results/eigsh.json`` (``eigsh_quick.json`` with ``--quick``).
 """
@@ -239,6 +241,8 @@ def mem_child(spec: dict) -> dict:
     fn = calls[spec["method"]]
     if spec["method"] == "scipy_lobpcg":
         fn = lambda f=fn: f(spec["lam1"])
+    if spec.get("warm"):
+        fn()  # compilation (ours) and first-call set-up (both) outside the measured call
     before = _rss()
     maxrss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     peak = [before]
@@ -271,9 +275,9 @@ def mem_child(spec: dict) -> dict:
 
 
 def run_mem(size: str, k: int, method: str, x0_path: str | None, lam1: float, float32: bool, timeout: float,
-            no_throw: bool = False) -> dict:
+            no_throw: bool = False, warm: bool = False) -> dict:
     spec = {"size": size, "k": k, "method": method, "x0": x0_path, "lam1": lam1, "float32": float32,
-            "no_throw": no_throw}
+            "no_throw": no_throw, "warm": warm}
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     try:
         proc = subprocess.run([sys.executable, __file__, "--mem-child", json.dumps(spec)], capture_output=True,
@@ -642,6 +646,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--min-time", type=float, default=4.0)
     ap.add_argument("--mem-k", type=int, default=100, help="k of the peak-memory subprocess runs (0: none)")
     ap.add_argument("--mem-methods", nargs="+", default=None, help="methods of the memory runs (default: all run)")
+    ap.add_argument("--mem-warm", action="store_true",
+                    help="measure each method's second call in its subprocess (compilation outside the figure)")
     ap.add_argument("--dense-max-n", type=int, default=7500)
     ap.add_argument("--name", default=None, help="results file name (default eigsh / eigsh_quick)")
     ap.add_argument("--results-dir", default=None)
@@ -732,7 +738,8 @@ def main(argv: list[str] | None = None) -> dict:
                     continue
                 print(f"    peak memory: {m} ...", flush=True)
                 timeout = 600.0 if m == "ours_dense" else max(60.0, 3 * t_est + 60)
-                r = run_mem(s, k, m, x0_path, cell["lam1"], args.float32, timeout=timeout, no_throw=args.no_throw)
+                r = run_mem(s, k, m, x0_path, cell["lam1"], args.float32, timeout=timeout * (2 if args.mem_warm else 1),
+                            no_throw=args.no_throw, warm=args.mem_warm)
                 mem.append({"mesh": label, "n_vertices": n, "k": k, "method": m, **r})
             if x0_path:
                 os.unlink(x0_path)
@@ -741,7 +748,8 @@ def main(argv: list[str] | None = None) -> dict:
     print()
     print(tables(cells, methods_shown))
     if mem:
-        print("\nPeak memory (one call in a fresh subprocess):\n\n" + mem_table(mem))
+        how = "the second call in a fresh subprocess" if args.mem_warm else "one call in a fresh subprocess"
+        print(f"\nPeak memory ({how}):\n\n" + mem_table(mem))
     targets = {}
     for c in cells:
         r = c["ratios_vs_scipy_si"]

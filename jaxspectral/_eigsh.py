@@ -40,11 +40,11 @@ __all__ = [
 
 Method = Literal["auto", "dense", "shift_invert", "block", "arpack", "lobpcg"]
 METHODS = ("auto", "dense", "shift_invert", "block", "arpack", "lobpcg")
-BLOCK_MIN_K = 80
+BLOCK_MIN_K = 48
 """``method="shift_invert"`` (and so ``"auto"`` on the CPU) runs the block solver from this many pairs on, ARPACK
-below. Same run, shared machine, one BLAS thread: block / ARPACK 0.67 (cat, k = 100), 0.82 (cat, k = 200), 0.76
-(115k vertices, k = 100) but 1.12 (cat, k = 50), 0.96 (115k, k = 50); and the isospectral value + gradient at
-k = 31 pairs took 1.3x / 1.4x ARPACK's on 1k / 4k vertices."""
+below. Block / ARPACK through ``eigsh`` (best of two calls, one BLAS thread, 2026-12-18 on commit b59995d, a
+shared machine): cat (7k vertices) 1.34 / 1.12 / 0.83 / 0.68 at k = 20 / 30 / 50 / 80; the cat subdivided once
+(29k) 1.18 / 1.05 / 0.91 at k = 30 / 40 / 50. The crossing lies near k = 45 at both sizes."""
 DENSE_MAX_N = 1500
 """``method="auto"`` uses the dense solver (full ``eigh``) up to this many vertices, shift-invert or LOBPCG above."""
 
