@@ -41,6 +41,7 @@ Everything here is NumPy / SciPy on float64 arrays; the JAX entry point wraps it
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import numpy as np
@@ -110,6 +111,73 @@ def _mass_mul(M):
     return lambda X: d[:, None] * X
 
 
+class _BlasThreads:
+    """The BLAS thread count inside a solve: one for the small products and the sequential rest, the configured
+    count (``OPENBLAS_NUM_THREADS``, threadpoolctl, the default) for the tall products against the basis only.
+    With OpenBLAS's 2 threads throughout, its hand-offs on the (8 x 8) and (n, 8) operations cost more than the
+    second thread gains: on a quiet 2-core machine (2026-12-18, commit bc4cca6) the cat's k = 100 solve took
+    0.67 s against 0.35 s on one thread. The count is process-wide: concurrent solves in threads may see each
+    other's setting (a speed, not a result, difference)."""
+
+    def __init__(self):
+        try:
+            from threadpoolctl import ThreadpoolController
+
+            self.libs = ThreadpoolController().select(user_api="blas").lib_controllers
+        except Exception:  # noqa: BLE001 - no controllable BLAS: leave it as it is
+            self.libs = []
+        self.full = [lc.get_num_threads() for lc in self.libs]
+        self.wide_ok = any(n > 1 for n in self.full)
+
+    def narrow(self) -> None:
+        for lc in self.libs:
+            lc.set_num_threads(1)
+
+    def wide(self) -> None:
+        for lc, n in zip(self.libs, self.full, strict=True):
+            lc.set_num_threads(n)
+
+
+_THREADS: _BlasThreads | None = None
+
+
+def _narrow_blas(f):
+    """Run a solve with one BLAS thread, widened by :func:`_wide` for the tall products; restored after."""
+
+    @functools.wraps(f)
+    def g(*args, **kwargs):
+        global _THREADS
+        outer, _THREADS = _THREADS, _BlasThreads()
+        if _THREADS.wide_ok:
+            _THREADS.narrow()
+        try:
+            return f(*args, **kwargs)
+        finally:
+            if _THREADS.wide_ok:
+                _THREADS.wide()
+            _THREADS = outer
+
+    return g
+
+
+def _wide(f):
+    """Run ``f`` with the configured BLAS threads inside a solve (one thread otherwise)."""
+
+    @functools.wraps(f)
+    def g(*args, **kwargs):
+        t = _THREADS
+        if t is None or not t.wide_ok:
+            return f(*args, **kwargs)
+        t.wide()
+        try:
+            return f(*args, **kwargs)
+        finally:
+            t.narrow()
+
+    return g
+
+
+@_wide
 def _tn(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """``X^T Y`` for Fortran-ordered float64 blocks through BLAS directly: NumPy's ``X.T @ Y`` on a tall basis is
     25-35% slower and does not use a second BLAS thread for this shape (115k x 376 against 8 columns: 63 / 34 ms
@@ -117,6 +185,7 @@ def _tn(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     return dgemm(1.0, X, Y, trans_a=1)
 
 
+@_wide
 def _sub_mul(W: np.ndarray, X: np.ndarray, h: np.ndarray) -> np.ndarray:
     """``W -= X h`` in place for a Fortran-ordered ``W`` (no temporary; 45 / 26 ms on 1 / 2 BLAS threads at
     115k x 376 against 8 columns, where NumPy's ``W -= X @ h`` takes 70 ms on either)."""
@@ -209,6 +278,7 @@ def _orthonormalize_robust(W, space, rng, against):
     return np.asfortranarray(Q), R
 
 
+@_narrow_blas
 def block_shift_invert(
     C: scipy.sparse.spmatrix,
     M: scipy.sparse.spmatrix,
@@ -443,6 +513,7 @@ def _ritz(T, V, space: _Space, m_app: int, m_tot: int, which, sigma: float, res_
 _ROWS = 2048  # row block of the in-place products: (2048 x 400) float64 is 6.5 MB, within the L2 + L3 budget
 
 
+@_wide
 def _rotate(V: np.ndarray, S: np.ndarray, m: int, p: int) -> None:
     """``V[:, :p] = V[:, :m] @ S[:, :p]`` in place, one row block at a time (each block's rows are read before
     they are written)."""

@@ -184,3 +184,45 @@ def test_last_step_layouts_agree(torus, monkeypatch):
     R = B._as_rows(V, 12, 3)
     R[:] = 1.5
     assert R.flags.c_contiguous and np.all(V[:, 12:15] == 1.5)
+
+
+def test_blas_threads_restored_after_a_solve(torus):
+    """The solver runs its small products on one BLAS thread and its tall ones on the configured count; the
+    configured count is what remains after the call, also when it raises."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    import jaxspectral._block_eigsh as B
+
+    C, M = js.laplacian(torus, mass="lumped")
+    Cs, Ms = C.to_scipy().tocsr(), M.to_scipy().tocsr()
+    ctl = threadpoolctl.ThreadpoolController()
+    if not ctl.select(user_api="blas").lib_controllers:
+        pytest.skip("no BLAS that threadpoolctl controls")
+    seen = []
+    real = B._tn.__wrapped__
+
+    def spy(X, Y):
+        seen.append(ctl.select(user_api="blas").lib_controllers[0].get_num_threads())
+        return real(X, Y)
+
+    with threadpoolctl.threadpool_limits(2, user_api="blas"):
+        B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=1.0)
+        assert ctl.select(user_api="blas").lib_controllers[0].get_num_threads() == 2
+        narrow = []
+        real_op = B._Space.op
+
+        def spy_op(self, U):
+            narrow.append(ctl.select(user_api="blas").lib_controllers[0].get_num_threads())
+            return real_op(self, U)
+
+        try:
+            B._tn = B._wide(spy)
+            B._Space.op = spy_op
+            B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=1.0)
+        finally:
+            B._tn = B._wide(real)
+            B._Space.op = real_op
+        assert seen and set(seen) == {2}
+        assert narrow and set(narrow) == {1}
+        with pytest.raises(ValueError):
+            B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=1.0, x0=np.zeros((3, 2)))
+        assert ctl.select(user_api="blas").lib_controllers[0].get_num_threads() == 2
