@@ -36,7 +36,7 @@ def _matmul_into(A: Any, x: np.ndarray, out: np.ndarray) -> np.ndarray:
     d = getattr(A, "d", None)
     if d is not None:
         return np.multiply(d[:, None], x, out=out)
-    if _csr_matvecs is not None and scipy.sparse.isspmatrix_csr(A) and A.dtype == np.float64:
+    if _csr_matvecs is not None and scipy.sparse.issparse(A) and A.format == "csr" and A.dtype == np.float64:
         out[...] = 0.0
         _csr_matvecs(A.shape[0], A.shape[1], x.shape[1], A.indptr, A.indices, A.data, x.ravel(), out.ravel())
         return out

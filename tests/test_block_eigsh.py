@@ -226,3 +226,23 @@ def test_blas_threads_restored_after_a_solve(torus):
         with pytest.raises(ValueError):
             B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=1.0, x0=np.zeros((3, 2)))
         assert ctl.select(user_api="blas").lib_controllers[0].get_num_threads() == 2
+
+
+def test_host_cg_products_write_in_place():
+    """The host CG's products: CSR (matrix or array) and other sparse formats into a given output, and the
+    in-place ``x -= B s`` on C-ordered blocks."""
+    import scipy.sparse
+
+    from jaxspectral._host_cg import _matmul_into, _sub_left
+
+    rng = np.random.default_rng(0)
+    A = scipy.sparse.random(300, 300, density=0.05, format="csr", random_state=0) + scipy.sparse.eye(300)
+    x = rng.standard_normal((300, 7))
+    for B in (scipy.sparse.csr_matrix(A), scipy.sparse.csr_array(A), A.tocsc()):
+        out = np.full((300, 7), np.nan)
+        assert _matmul_into(B, x, out) is out
+        np.testing.assert_allclose(out, A @ x, rtol=1e-13, atol=1e-13)
+    U, s = rng.standard_normal((300, 5)), rng.standard_normal((5, 7))
+    y = x.copy()
+    _sub_left(y, U, s)
+    np.testing.assert_allclose(y, x - U @ s, rtol=1e-13, atol=1e-12)
