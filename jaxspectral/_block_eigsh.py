@@ -62,7 +62,9 @@ class BlockResult(NamedTuple):
     Attributes
     ----------
     evals : (p,) ascending eigenvalues; the first ``nconv`` converged, the rest guard Ritz values (upper bounds).
-    evecs : (n, p) ``M``-orthonormal Ritz vectors.
+    evecs : (n, p) ``M``-orthonormal Ritz vectors, C-ordered; usually a view into the solver's basis (no copy of
+        (n, p) is made: at 115k vertices, k = 100, that keeps the peak at the basis plus the factor), so it holds
+        the basis's memory while it lives: copy it to keep it longer.
     residuals : (p,) relative residual estimates after the last inverse step (see the module docstring).
     restarts : int, number of Rayleigh-Ritz cycles.
     applied : int, number of columns the inverse was applied to (solves).
@@ -534,12 +536,13 @@ def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) 
     solve instead of the Krylov relation, whose round-off, the solves' own, would stay in the residual: 2.6e-9
     against 7e-11 on the cat at k = 100; the inverse step damps the high-frequency round-off that ``C``
     amplifies in the residual). Returns the ascending values (nconv,) and the ``M``-orthonormal real vectors
-    (n, kept) as a new C-ordered array: the purified ones, then the guard Ritz vectors.
+    (n, kept) as a C-ordered array: the purified ones, then the guard Ritz vectors. The array lies in the basis's
+    memory (its columns ``kept : 2 kept``) when the basis has that many columns, a new one otherwise.
 
     The solves run on column groups of at most ``_GROUP``; each group's right-hand side lives in the basis's
     free columns ``kept : m_tot`` and its result in the wanted vectors' own columns once they are read, so the
-    only new (n, *) arrays are the result and the factor's workspace for one group (115k vertices, k = 100: peak
-    memory 640 MiB with one 101-column solve, 917 MiB with (n, nconv) temporaries)."""
+    only new (n, *) array is the factor's workspace for one group (115k vertices, k = 100, peak memory of the host
+    solve: 640 MiB with one 101-column solve and a new result, 917 MiB with (n, nconv) temporaries)."""
     n = V.shape[0]
     sq = space.sq
     groups = [(c0, min(_GROUP, nconv - c0)) for c0 in range(0, nconv, _GROUP)]
@@ -569,7 +572,8 @@ def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) 
             A[r0:r0 + v, c0:c0 + w] = Xr.T @ CX
             Bm[r0:r0 + v, c0:c0 + w] = Xr.T @ MX
     w_, S = scipy.linalg.eigh(0.5 * (A + A.T), 0.5 * (Bm + Bm.T))
-    out = np.empty((n, kept))
+    # the result in the basis's columns kept : 2 kept (free once the solves are done) when there are that many
+    out = _as_rows(V, kept, kept) if m_tot >= 2 * kept else np.empty((n, kept))
     for lo in range(0, n, _ROWS):
         acc = out[lo:lo + _ROWS, :nconv]
         acc[:] = 0.0

@@ -232,7 +232,7 @@ def host_shift_invert(
     area = float(M.sum())
     res_shift = 0.01 * 4.0 * np.pi / area if area > 0 else 1.0
     r = block_shift_invert(C, M, k, float(sigma), res_shift=res_shift, tol=tol)
-    return r.evals[:k], r.evecs[:, :k]
+    return r.evals[:k].copy(), np.array(r.evecs[:, :k])  # a copy: the solver's vectors view its whole basis
 
 
 def _shift_invert(C: SymmetricSparse, M: SymmetricSparse, k: int, sigma: float) -> tuple[Array, Array, Array]:
@@ -261,7 +261,7 @@ def _host_block(cp, mp, k, kept, sigma, tol, guard, cd, co, md, mo, neg_sigma, r
                                x0=None if x0 is None else np.asarray(x0, np.float64), factor=factor)
     dtype = np.asarray(cd).dtype
     if r.evecs.shape[1] == kept and dtype == np.float64:
-        block = r.evecs  # a new C-ordered array already: no (n, kept) copy
+        block = r.evecs  # C-ordered, in the solver's basis: the program copies it, then the basis is freed
     else:
         block = np.zeros((cp.n, kept), dtype)
         m = min(kept, r.evecs.shape[1])
