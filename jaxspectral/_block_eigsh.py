@@ -567,7 +567,7 @@ def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) 
     Bm = np.empty((nconv, nconv))
     for (c0, w), Xg in zip(groups, X, strict=True):
         CX = C @ Xg
-        MX = (sq * sq)[:, None] * Xg if space.diagonal else space.mmul(Xg)
+        MX = space.mmul(Xg)  # M times real vectors (a diagonal mass as a scaling)
         for (r0, v), Xr in zip(groups, X, strict=True):
             A[r0:r0 + v, c0:c0 + w] = Xr.T @ CX
             Bm[r0:r0 + v, c0:c0 + w] = Xr.T @ MX

@@ -186,7 +186,7 @@ def test_last_step_layouts_agree(torus, monkeypatch):
     assert R.flags.c_contiguous and np.all(V[:, 12:15] == 1.5)
 
 
-def test_blas_threads_restored_after_a_solve(torus):
+def test_blas_threads_restored_after_a_solve(torus, monkeypatch):
     """The solver runs its small products on one BLAS thread and its tall ones on the configured count; the
     configured count is what remains after the call, also when it raises."""
     threadpoolctl = pytest.importorskip("threadpoolctl")
@@ -197,35 +197,33 @@ def test_blas_threads_restored_after_a_solve(torus):
     ctl = threadpoolctl.ThreadpoolController()
     if not ctl.select(user_api="blas").lib_controllers:
         pytest.skip("no BLAS that threadpoolctl controls")
-    seen = []
-    real = B._tn.__wrapped__
 
-    def spy(X, Y):
-        seen.append(ctl.select(user_api="blas").lib_controllers[0].get_num_threads())
-        return real(X, Y)
+    def threads():
+        return ctl.select(user_api="blas").lib_controllers[0].get_num_threads()
+
+    wide, narrow = [], []
+    real_tn, real_op = B._tn.__wrapped__, B._Space.op
+
+    def spy_tn(X, Y):
+        wide.append(threads())
+        return real_tn(X, Y)
+
+    def spy_op(self, U):
+        narrow.append(threads())
+        return real_op(self, U)
 
     with threadpoolctl.threadpool_limits(2, user_api="blas"):
         B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=1.0)
-        assert ctl.select(user_api="blas").lib_controllers[0].get_num_threads() == 2
-        narrow = []
-        real_op = B._Space.op
-
-        def spy_op(self, U):
-            narrow.append(ctl.select(user_api="blas").lib_controllers[0].get_num_threads())
-            return real_op(self, U)
-
-        try:
-            B._tn = B._wide(spy)
-            B._Space.op = spy_op
+        assert threads() == 2
+        with monkeypatch.context() as m:
+            m.setattr(B, "_tn", B._wide(spy_tn))
+            m.setattr(B._Space, "op", spy_op)
             B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=1.0)
-        finally:
-            B._tn = B._wide(real)
-            B._Space.op = real_op
-        assert seen and set(seen) == {2}
+        assert wide and set(wide) == {2}
         assert narrow and set(narrow) == {1}
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError):  # a warm start of the wrong height fails inside the solve
             B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=1.0, x0=np.zeros((3, 2)))
-        assert ctl.select(user_api="blas").lib_controllers[0].get_num_threads() == 2
+        assert threads() == 2
 
 
 def test_host_cg_products_write_in_place():
