@@ -142,9 +142,10 @@ def make_calls(C, M, k: int, x0, dtype, amg: bool, throw: bool = True):
     X0 = rng.standard_normal((n, k + guard(k)))
 
     def scipy_cholmod():
-        # what an expert does: ARPACK with a CHOLMOD factor of C - sigma M as OPinv (cholespy, inside the timing)
+        # what an expert does: ARPACK with a CHOLMOD factor of C - sigma M as OPinv (cholespy's binding, inside
+        # the timing)
         A = (Cs - SIGMA * Ms).tocsr()
-        f = factorize_spd(A, method="cholmod" if cholmod_available() else "auto")
+        f = factorize_spd(A, method="cholespy" if cholmod_available() else "auto")
         w, U = sla.eigsh(Cs, k, M=Ms, sigma=SIGMA, OPinv=f.as_linear_operator())
         o = np.argsort(w)
         return w[o], U[:, o], {"factor": f.kind}

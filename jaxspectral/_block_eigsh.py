@@ -49,6 +49,7 @@ import scipy.linalg
 import scipy.sparse
 from scipy.linalg.blas import dgemm
 
+from . import _cholmod
 from ._factor import HostFactor, factorize_spd
 
 __all__ = ["BlockResult", "block_shift_invert", "block_params"]
@@ -142,14 +143,59 @@ class _BlasThreads:
 
 _THREADS: _BlasThreads | None = None
 
+_PAR_MIN_ROWS = 16384  # fewer rows: the tall products stay on the calling thread (a hand-off costs ~50 us)
+
+
+class _Host:
+    """The host threads of one solve (:func:`jaxspectral._cholmod.solve_threads`, one below ``_PAR_MIN_ROWS``
+    rows): the tall products split their rows over them (NumPy's ``matmul`` releases the GIL; each part runs on
+    one BLAS thread), and the factor's solves split their columns. 115k x 300 against 8 columns, 2-core machine:
+    ``V^T W`` 46 -> 28 ms, ``W -= V h`` 46 -> 25 ms. ``scratch`` keeps the (n, b) products' buffers for the
+    solve's duration (fresh memory is expensive here)."""
+
+    def __init__(self, n: int):
+        self.t = _cholmod.solve_threads() if n >= _PAR_MIN_ROWS else 1
+        self.scratch: dict[tuple[str, tuple[int, int]], np.ndarray] = {}
+
+    def parts(self, n: int) -> list[tuple[int, int]]:
+        return [(n * i // self.t, n * (i + 1) // self.t) for i in range(self.t)]
+
+    def buffer(self, name: str, shape: tuple[int, int]) -> np.ndarray:
+        """A Fortran-ordered scratch array, the same one for the same ``name`` and ``shape``."""
+        b = self.scratch.get((name, shape))
+        if b is None:
+            b = self.scratch[(name, shape)] = np.empty(shape, order="F")
+        return b
+
+
+_HOST: _Host | None = None
+
+
+def _run(parts: list, fn) -> list:
+    """``[fn(*part) for part in parts]``, the first part on the calling thread, the others on the host pool."""
+    if len(parts) == 1:
+        return [fn(*parts[0])]
+    pool = _cholmod._pool(len(parts) - 1)
+    futures = [pool.submit(fn, *p) for p in parts[1:]]
+    first = fn(*parts[0])
+    return [first] + [f.result() for f in futures]
+
+
+def _split() -> _Host | None:
+    """The solve's host threads when there are several, else None."""
+    h = _HOST
+    return h if h is not None and h.t > 1 else None
+
 
 def _narrow_blas(f):
-    """Run a solve with one BLAS thread, widened by :func:`_wide` for the tall products; restored after."""
+    """Run a solve (its first argument ``C`` gives the rows) with one BLAS thread, widened by :func:`_wide` for
+    the tall products when the solve has one host thread; restored after."""
 
     @functools.wraps(f)
     def g(*args, **kwargs):
-        global _THREADS
+        global _THREADS, _HOST
         outer, _THREADS = _THREADS, _BlasThreads()
+        outer_host, _HOST = _HOST, _Host(args[0].shape[0])
         if _THREADS.wide_ok:
             _THREADS.narrow()
         try:
@@ -157,18 +203,19 @@ def _narrow_blas(f):
         finally:
             if _THREADS.wide_ok:
                 _THREADS.wide()
-            _THREADS = outer
+            _THREADS, _HOST = outer, outer_host
 
     return g
 
 
 def _wide(f):
-    """Run ``f`` with the configured BLAS threads inside a solve (one thread otherwise)."""
+    """Run ``f`` with the configured BLAS threads inside a solve with one host thread (one BLAS thread
+    otherwise: several host threads split the work themselves)."""
 
     @functools.wraps(f)
     def g(*args, **kwargs):
         t = _THREADS
-        if t is None or not t.wide_ok:
+        if t is None or not t.wide_ok or _split() is not None:
             return f(*args, **kwargs)
         t.wide()
         try:
@@ -184,14 +231,30 @@ def _tn(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """``X^T Y`` for Fortran-ordered float64 blocks through BLAS directly: NumPy's ``X.T @ Y`` on a tall basis is
     25-35% slower and does not use a second BLAS thread for this shape (115k x 376 against 8 columns: 63 / 34 ms
     on 1 / 2 threads against 48 / 31 ms here)."""
-    return dgemm(1.0, X, Y, trans_a=1)
+    host = _split()
+    if host is None:
+        return dgemm(1.0, X, Y, trans_a=1)
+    parts = _run(host.parts(X.shape[0]), lambda lo, hi: X[lo:hi].T @ Y[lo:hi])
+    return functools.reduce(np.add, parts[1:], parts[0])
 
 
 @_wide
 def _sub_mul(W: np.ndarray, X: np.ndarray, h: np.ndarray) -> np.ndarray:
     """``W -= X h`` in place for a Fortran-ordered ``W`` (no temporary; 45 / 26 ms on 1 / 2 BLAS threads at
-    115k x 376 against 8 columns, where NumPy's ``W -= X @ h`` takes 70 ms on either)."""
-    return dgemm(-1.0, X, np.asfortranarray(h), 1.0, W, overwrite_c=True)
+    115k x 376 against 8 columns, where NumPy's ``W -= X @ h`` takes 70 ms on either). With several host threads,
+    row parts through a kept (n, b) buffer."""
+    host = _split()
+    if host is None:
+        return dgemm(-1.0, X, np.asfortranarray(h), 1.0, W, overwrite_c=True)
+    hf = np.asfortranarray(h)
+    tmp = host.buffer("sub_mul", W.shape)
+
+    def part(lo, hi):
+        np.matmul(X[lo:hi], hf, out=tmp[lo:hi])
+        np.subtract(W[lo:hi], tmp[lo:hi], out=W[lo:hi])
+
+    _run(host.parts(W.shape[0]), part)
+    return W
 
 
 class _Space:
@@ -206,9 +269,21 @@ class _Space:
         d = M.diagonal() if scipy.sparse.issparse(M) else np.asarray(M, np.float64)
         self.diagonal = not scipy.sparse.issparse(M) or (M.nnz == np.count_nonzero(d) == M.shape[0])
         self.sq = np.sqrt(d) if self.diagonal else None
+        self.d = d if self.diagonal else None
+        self.M_csr = None if self.diagonal else scipy.sparse.csr_matrix(M)
 
     def op(self, U: np.ndarray) -> np.ndarray:
         """The operator on the block ``U`` (n, b): a Fortran-ordered (n, b) array."""
+        if self.factor.binding == "direct":  # any layout in and out: the factor's chunks read U's columns
+            W = np.empty(U.shape, order="F")
+            if self.diagonal:
+                rhs = np.multiply(self.sq[:, None], U, out=_HOST.buffer("op", U.shape)) if _HOST else self.sq[:, None] * U
+            else:
+                rhs = self.mmul(U)
+            self.factor.solve(rhs, out=W)
+            if self.diagonal:
+                W *= self.sq[:, None]
+            return W
         X = self.factor.solve(np.ascontiguousarray(self.sq[:, None] * U if self.diagonal else self.mmul(U)))
         W = np.empty(X.shape, order="F")
         if self.diagonal:
@@ -500,12 +575,18 @@ def _ritz(T, V, space: _Space, m_app: int, m_tot: int, which, sigma: float, res_
     if rows is not None:  # eigenvectors of mesh Laplacians are spread out: a row sample estimates the norm
         my = np.sqrt(V.shape[0] / rows.size) * np.linalg.norm((V[rows, :m_app] @ S) * space.sq[rows, None], axis=0)
     elif space.diagonal:
-        sq2 = np.zeros(S.shape[1])
-        for lo in range(0, V.shape[0], _ROWS):
-            Yc = V[lo:lo + _ROWS, :m_app] @ S
-            Yc *= space.sq[lo:lo + _ROWS, None]
-            sq2 += np.einsum("ij,ij->j", Yc, Yc)
-        my = np.sqrt(sq2)
+        host = _split()
+        t = 1 if host is None else host.t
+
+        def part(i, _):
+            sq2 = np.zeros(S.shape[1])
+            for lo in range(i * _ROWS, V.shape[0], t * _ROWS):
+                Yc = V[lo:lo + _ROWS, :m_app] @ S
+                Yc *= space.sq[lo:lo + _ROWS, None]
+                sq2 += np.einsum("ij,ij->j", Yc, Yc)
+            return sq2
+
+        my = np.sqrt(functools.reduce(np.add, _run([(i, None) for i in range(t)], part)))
     else:
         my = np.linalg.norm(space.mass_real(V[:, :m_app] @ S), axis=0)
     res_p = (lam - sigma) ** 2 * mr / ((np.abs(lam) + res_shift) * my)
@@ -520,8 +601,14 @@ def _rotate(V: np.ndarray, S: np.ndarray, m: int, p: int) -> None:
     """``V[:, :p] = V[:, :m] @ S[:, :p]`` in place, one row block at a time (each block's rows are read before
     they are written)."""
     Sp = np.asfortranarray(S[:, :p])
-    for lo in range(0, V.shape[0], _ROWS):
-        V[lo:lo + _ROWS, :p] = V[lo:lo + _ROWS, :m] @ Sp
+    host = _split()
+    t = 1 if host is None else host.t
+
+    def part(i, _):
+        for lo in range(i * _ROWS, V.shape[0], t * _ROWS):
+            V[lo:lo + _ROWS, :p] = V[lo:lo + _ROWS, :m] @ Sp
+
+    _run([(i, None) for i in range(t)], part)
 
 
 def _as_rows(V: np.ndarray, c0: int, c: int) -> np.ndarray:
@@ -562,25 +649,43 @@ def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) 
         else:  # too few free columns (a warm start that converged at once): new arrays
             Xg = space.factor.solve(np.ascontiguousarray(space.mass_real(U)))
         X.append(Xg)
-    # Rayleigh-Ritz of (C, M) on X, block by block: no further (n, nconv) arrays
-    A = np.empty((nconv, nconv))
-    Bm = np.empty((nconv, nconv))
-    for (c0, w), Xg in zip(groups, X, strict=True):
-        CX = C @ Xg
-        MX = space.mmul(Xg)  # M times real vectors (a diagonal mass as a scaling)
-        for (r0, v), Xr in zip(groups, X, strict=True):
-            A[r0:r0 + v, c0:c0 + w] = Xr.T @ CX
-            Bm[r0:r0 + v, c0:c0 + w] = Xr.T @ MX
+    # Rayleigh-Ritz of (C, M) on X, block by block: no further (n, nconv) arrays; row parts on the host threads
+    host = _split()
+    parts = [(0, n)] if host is None else host.parts(n)
+    C_rows = [C[lo:hi] for lo, hi in parts] if len(parts) > 1 else [C]
+    M_rows = None if space.diagonal else [space.M_csr[lo:hi] for lo, hi in parts] if len(parts) > 1 else [space.M_csr]
+    A = np.zeros((nconv, nconv))
+    Bm = np.zeros((nconv, nconv))
+
+    def gram(i, _):
+        lo, hi = parts[i]
+        Ai, Bi = np.empty((nconv, nconv)), np.empty((nconv, nconv))
+        for (c0, w), Xg in zip(groups, X, strict=True):
+            CX = C_rows[i] @ Xg
+            MX = space.d[lo:hi, None] * Xg[lo:hi] if space.diagonal else M_rows[i] @ Xg  # M times real vectors
+            for (r0, v), Xr in zip(groups, X, strict=True):
+                Ai[r0:r0 + v, c0:c0 + w] = Xr[lo:hi].T @ CX
+                Bi[r0:r0 + v, c0:c0 + w] = Xr[lo:hi].T @ MX
+        return Ai, Bi
+
+    for Ai, Bi in _run([(i, None) for i in range(len(parts))], gram):
+        A += Ai
+        Bm += Bi
     w_, S = scipy.linalg.eigh(0.5 * (A + A.T), 0.5 * (Bm + Bm.T))
     # the result in the basis's columns kept : 2 kept (free once the solves are done) when there are that many
     out = _as_rows(V, kept, kept) if m_tot >= 2 * kept else np.empty((n, kept))
-    for lo in range(0, n, _ROWS):
-        acc = out[lo:lo + _ROWS, :nconv]
-        acc[:] = 0.0
-        for (c0, w), Xg in zip(groups, X, strict=True):
-            acc += Xg[lo:lo + _ROWS] @ S[c0:c0 + w]
-        guard = V[lo:lo + _ROWS, nconv:kept]
-        out[lo:lo + _ROWS, nconv:] = guard / sq[lo:lo + _ROWS, None] if space.diagonal else guard
+    t = len(parts)
+
+    def combine(i, _):
+        for lo in range(i * _ROWS, n, t * _ROWS):
+            acc = out[lo:lo + _ROWS, :nconv]
+            acc[:] = 0.0
+            for (c0, w), Xg in zip(groups, X, strict=True):
+                acc += Xg[lo:lo + _ROWS] @ S[c0:c0 + w]
+            guard = V[lo:lo + _ROWS, nconv:kept]
+            out[lo:lo + _ROWS, nconv:] = guard / sq[lo:lo + _ROWS, None] if space.diagonal else guard
+
+    _run([(i, None) for i in range(t)], combine)
     return w_, out
 
 

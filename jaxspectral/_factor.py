@@ -1,9 +1,11 @@
 """Host sparse factorisations of symmetric positive definite matrices (``C + s M`` and friends).
 
-One place decides how the library factors a sparse SPD matrix on the host: a supernodal Cholesky factorisation
-(SuiteSparse CHOLMOD through the ``cholespy`` wheel) when it is installed, SciPy's SuperLU otherwise (or when the
-Cholesky factorisation reports the matrix not positive definite). Used by the shift-invert eigensolver, the exact
-VJP's shifted solves, the LOBPCG host preconditioner and the heat-method geodesics.
+One place decides how the library factors a sparse SPD matrix on the host: a sparse Cholesky factorisation
+(SuiteSparse CHOLMOD from the ``cholespy`` wheel) when it is installed, SciPy's SuperLU otherwise (or when the
+Cholesky factorisation reports the matrix not positive definite). CHOLMOD is called through its C API
+(:mod:`jaxspectral._cholmod`: a simplicial factor, solves that release the GIL and run column chunks on several
+threads) and through cholespy's Python binding where that path is unavailable. Used by the shift-invert
+eigensolver, the exact VJP's shifted solves, the LOBPCG host preconditioner and the heat-method geodesics.
 
 Measured on cat-00 (7207 vertices, ``C + 0.01 M``, 2-core CPU): one solve 0.3 ms (CHOLMOD) against 0.6-1.1 ms
 (SuperLU, COLAMD) and 0.6 ms (SuperLU, symmetric minimum degree); a 110-column block 29-51 ms against 52-61 ms;
@@ -19,6 +21,8 @@ import weakref
 import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
+
+from . import _cholmod
 
 try:  # optional: a self-contained wheel bundling CHOLMOD
     import cholespy as _cholespy
@@ -49,28 +53,43 @@ class HostFactor:
     Attributes
     ----------
     kind : str
-        ``"cholmod"`` (supernodal Cholesky) or ``"superlu"``.
+        ``"cholmod"`` (sparse Cholesky) or ``"superlu"``.
+    binding : str
+        ``"direct"`` (CHOLMOD's C API, :mod:`jaxspectral._cholmod`), ``"cholespy"`` (its Python binding) or
+        ``"superlu"``.
     n : int
         Matrix size.
     """
 
-    def __init__(self, kind: str, n: int, impl):
+    def __init__(self, kind: str, n: int, impl, binding: str | None = None):
         self.kind = kind
         self.n = n
         self._impl = impl
+        self.binding = binding or ("cholespy" if kind == "cholmod" else kind)
         _LIVE.add(self)
 
     def solve(self, b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``A^{-1} b`` for ``b`` of shape (n,) or (n, r); returns float64 of the same shape.
 
-        ``out``: a C-ordered, writable float64 array of ``b``'s shape that receives the result (and is returned);
-        it must not overlap ``b``. Large solves reuse memory this way instead of allocating their result."""
+        ``out``: a writable float64 array of ``b``'s shape that receives the result (and is returned); it must
+        not overlap ``b``. C-ordered, or of any layout with the direct CHOLMOD path. Large solves reuse memory
+        this way instead of allocating their result. Without ``out`` the result is C-ordered, except that the
+        direct path returns a Fortran-ordered result for a Fortran-ordered (n, r) ``b``."""
         b = np.asarray(b, dtype=np.float64)
         if b.shape[0] != self.n:
             raise ValueError(f"right-hand side has {b.shape[0]} rows; the factor is {self.n} x {self.n}")
-        if out is not None and not (out.shape == b.shape and out.dtype == np.float64 and out.flags.c_contiguous
-                                    and out.flags.writeable):
-            raise ValueError(f"out must be a writable C-ordered float64 array of shape {b.shape}")
+        direct = self.binding == "direct"
+        if out is not None and not (out.shape == b.shape and out.dtype == np.float64 and out.flags.writeable
+                                    and (direct or out.flags.c_contiguous)):
+            raise ValueError(f"out must be a writable {'' if direct else 'C-ordered '}float64 array of shape "
+                             f"{b.shape}")
+        if direct:
+            if out is None:
+                fortran = b.ndim == 2 and b.flags.f_contiguous and not b.flags.c_contiguous
+                out = np.empty(b.shape, order="F" if fortran else "C")
+            if b.size:
+                self._impl.solve(b, out)
+            return out
         if self.kind == "cholmod":
             if not (b.flags.c_contiguous and b.flags.writeable):  # the binding takes writable C-ordered arrays
                 b = np.array(b, order="C")
@@ -104,28 +123,37 @@ def factorize_spd(a: scipy.sparse.spmatrix, method: str = "auto") -> HostFactor:
     ----------
     a : scipy.sparse matrix, shape (n, n)
         Symmetric positive definite (both triangles stored); cast to float64.
-    method : {"auto", "cholmod", "superlu"}
+    method : {"auto", "cholmod", "cholespy", "superlu"}
         ``"auto"``: CHOLMOD when ``cholespy`` is installed, falling back to SuperLU if CHOLMOD finds the matrix
-        not positive definite (numerically semidefinite input still gets a factor).
+        not positive definite (numerically semidefinite input still gets a factor). ``"cholmod"``: CHOLMOD
+        through its C API where available, else through cholespy's binding; ``"cholespy"``: through the binding
+        (its own settings: the reference of ``benchmarks/bench_eigsh.py``).
 
     Returns
     -------
     HostFactor
     """
-    if method not in ("auto", "cholmod", "superlu"):
-        raise ValueError(f"unknown factorisation {method!r}; expected 'auto', 'cholmod' or 'superlu'")
+    if method not in ("auto", "cholmod", "cholespy", "superlu"):
+        raise ValueError(f"unknown factorisation {method!r}; expected 'auto', 'cholmod', 'cholespy' or 'superlu'")
     a = scipy.sparse.csr_matrix(a, dtype=np.float64)
     a.sum_duplicates()
     n = a.shape[0]
     if method == "superlu" or (method == "auto" and _cholespy is None):
         return _superlu(a)
     if _cholespy is None:
-        raise ImportError("method='cholmod' needs the 'cholespy' package (pip install cholespy)")
+        raise ImportError(f"method={method!r} needs the 'cholespy' package (pip install cholespy)")
+    if method != "cholespy" and _cholmod.available():
+        try:
+            return HostFactor("cholmod", n, _cholmod.CholmodFactor(a), binding="direct")
+        except ValueError:  # "Matrix is not positive definite!"
+            if method == "cholmod":
+                raise
+            return _superlu(a)
     try:
         impl = _cholespy.CholeskySolverD(n, a.indptr.astype(np.int32), a.indices.astype(np.int32),
                                          np.ascontiguousarray(a.data), _cholespy.MatrixType.CSR)
     except ValueError:  # "Matrix is not positive definite!"
-        if method == "cholmod":
+        if method != "auto":
             raise
         return _superlu(a)
     return HostFactor("cholmod", n, impl)

@@ -244,3 +244,34 @@ def test_host_cg_products_write_in_place():
     y = x.copy()
     _sub_left(y, U, s)
     np.testing.assert_allclose(y, x - U @ s, rtol=1e-13, atol=1e-12)
+
+
+@pytest.mark.parametrize("mass", ["lumped", "fem"])
+def test_host_threads_give_the_same_pairs(torus, mass, monkeypatch):
+    """Several host threads (row parts of the tall products, column chunks of the solves) give the pairs of one
+    thread: the same eigenvalues to round-off and the same vectors up to sign."""
+    import jaxspectral._block_eigsh as B
+
+    C, M = js.laplacian(torus, mass=mass)
+    Cs, Ms = C.to_scipy().tocsr(), M.to_scipy().tocsr()
+    monkeypatch.setattr(B, "_PAR_MIN_ROWS", 0)  # the torus is far below the size where they start
+    seen = []
+    real_run = B._run
+
+    def spy_run(parts, fn):
+        seen.append(len(parts))
+        return real_run(parts, fn)
+
+    monkeypatch.setattr(B, "_run", spy_run)
+    out = {}
+    for t in ("1", "3"):
+        monkeypatch.setenv("JAXSPECTRAL_SOLVE_THREADS", t)
+        seen.clear()
+        out[t] = B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=1.0, tol=1e-10)
+        assert set(seen) == {int(t)}
+    a, b = out["1"], out["3"]
+    assert a.converged and b.converged and a.applied == b.applied
+    np.testing.assert_allclose(b.evals[1:21], a.evals[1:21], rtol=1e-11)
+    # the torus's double eigenvalues: compare the spanned subspaces of the 21 wanted vectors
+    P = a.evecs[:, :21].T @ (Ms @ b.evecs[:, :21])
+    np.testing.assert_allclose(np.linalg.svd(P, compute_uv=False), 1.0, atol=1e-8)

@@ -69,12 +69,19 @@ def test_solve_into_out():
     A = scipy.sparse.csr_matrix(scipy.sparse.diags([4.0, 5.0, 6.0]) + 0.5 * scipy.sparse.eye(3, k=1)
                                 + 0.5 * scipy.sparse.eye(3, k=-1))
     b = np.arange(6.0).reshape(3, 2)
-    for method in ("cholmod", "superlu"):
-        if method == "cholmod" and not _factor.cholmod_available():
+    for method in ("cholmod", "cholespy", "superlu"):
+        if method != "superlu" and not _factor.cholmod_available():
             continue
         f = _factor.factorize_spd(A, method=method)
         out = np.empty((3, 2))
         assert f.solve(b, out=out) is out
         np.testing.assert_allclose(A @ out, b, atol=1e-12)
-        with pytest.raises(ValueError, match="C-ordered float64"):
-            f.solve(b, out=np.empty((3, 2), order="F"))
+        if f.binding == "direct":  # any layout
+            out_f = np.empty((3, 2), order="F")
+            assert f.solve(b, out=out_f) is out_f
+            np.testing.assert_allclose(A @ out_f, b, atol=1e-12)
+        else:
+            with pytest.raises(ValueError, match="C-ordered float64"):
+                f.solve(b, out=np.empty((3, 2), order="F"))
+        with pytest.raises(ValueError, match="float64 array of shape"):
+            f.solve(b, out=np.empty((3, 2), np.float32))
