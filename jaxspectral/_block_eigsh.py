@@ -277,7 +277,8 @@ class _Space:
         if self.factor.binding == "direct":  # any layout in and out: the factor's chunks read U's columns
             W = np.empty(U.shape, order="F")
             if self.diagonal:
-                rhs = np.multiply(self.sq[:, None], U, out=_HOST.buffer("op", U.shape)) if _HOST else self.sq[:, None] * U
+                out = _HOST.buffer("op", U.shape) if _HOST else np.empty(U.shape, order="F")
+                rhs = np.multiply(self.sq[:, None], U, out=out)
             else:
                 rhs = self.mmul(U)
             self.factor.solve(rhs, out=W)
