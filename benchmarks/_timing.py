@@ -148,6 +148,17 @@ def source_revision() -> dict[str, Any]:
     return {"commit": commit or None, "dirty": bool(status.strip())}
 
 
+def _cpu_model() -> str | None:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return None
+
+
 def machine_info() -> dict[str, Any]:
     """CPU count, platform, Python and library versions, JAX backend and devices, x64 flag, source commit."""
     return {
@@ -156,6 +167,7 @@ def machine_info() -> dict[str, Any]:
         "affinity_cpus": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None,
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
+        "cpu_model": _cpu_model(),
         "python": platform.python_version(),
         "versions": {
             d: _version(d) for d in ("jax", "jaxlib", "numpy", "scipy", "libigl", "robust_laplacian", "trimesh")

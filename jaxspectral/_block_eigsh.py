@@ -4,10 +4,17 @@ The solver behind ``eigsh(method="shift_invert")``, the CPU default of ``method=
 ARPACK (``method="arpack"``) applies the inverse one vector at a time and reorthogonalises with matrix-vector products
 (BLAS-2): on the cat subdivided twice (115k vertices, k = 100) its 255 single-vector solves take 2 s of a 19 s call
 (one core), the rest is its own dense work. Here the Krylov space is built a block of ``b`` vectors at a time: one
-multi-right-hand-side solve per block with the sparse Cholesky factor (CHOLMOD solves an 8-column block at 2.4x
-(cat) / 1.9x (115k) less time per column than one vector), block Gram-Schmidt and a Cholesky QR (matrix-matrix
-products, BLAS-3), a Rayleigh-Ritz step on the projected matrix (which comes for free from the orthogonalisation
-coefficients) and a thick restart that keeps the ``k + guard`` best Ritz vectors.
+multi-right-hand-side solve per block with the sparse Cholesky factor (CHOLMOD's simplicial solve through its C
+API, :mod:`jaxspectral._cholmod`: an 8-column block at 2.7x less time per column than one vector at 115k, its
+4-column chunks on the host threads), block Gram-Schmidt and a Cholesky QR (matrix-matrix products, BLAS-3), a
+Rayleigh-Ritz step on the projected matrix (which comes for free from the orthogonalisation coefficients) and a
+thick restart that keeps the ``k + guard`` best Ritz vectors.
+
+Threads. From ``_PAR_MIN_ROWS`` rows on, the solve's host threads (:func:`jaxspectral._cholmod.solve_threads`,
+``$JAXSPECTRAL_SOLVE_THREADS``) share the work that scales with ``n``: the solves' column chunks, the tall products
+against the basis in row parts (NumPy's ``matmul`` releases the GIL), the in-place rotation and the last step's
+Gram matrices in row blocks. Each part runs on one BLAS thread; with one host thread the tall products use the
+configured BLAS threads instead (:class:`_BlasThreads`).
 
 Orthogonalisation. Block products of width 8 against the basis are bound by memory bandwidth (16 columns cost 1.2x
 8), so the cost is the number of reads of the basis. A first pass against the blocks the Krylov relation couples the

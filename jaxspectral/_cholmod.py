@@ -156,11 +156,25 @@ _POOL: concurrent.futures.ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
 
+def _after_fork_in_child() -> None:
+    # a forked child has none of the parent's pool threads: work queued to the inherited pool would never run
+    global _POOL, _POOL_LOCK
+    _POOL, _POOL_LOCK = None, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
 def _pool(workers: int) -> concurrent.futures.ThreadPoolExecutor:
+    """The host threads' pool, with at least ``workers`` threads (shared by the factor's solves and the row parts
+    of :mod:`jaxspectral._block_eigsh` and :mod:`jaxspectral._host_cg`; no task waits on another, so sharing it
+    cannot deadlock)."""
     global _POOL
     with _POOL_LOCK:
         if _POOL is None or _POOL._max_workers < workers:
-            _POOL = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxspectral-solve")
+            # a smaller pool stays alive (a caller may still be submitting to it); its idle threads cost nothing
+            _POOL = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="jaxspectral-host")
         return _POOL
 
 
@@ -243,6 +257,8 @@ class CholmodFactor:
         up.sum_duplicates()
         up.sort_indices()
         n = up.shape[0]
+        if up.nnz >= 2**31:
+            raise ValueError(f"{up.nnz} entries in the upper triangle: CHOLMOD's 32-bit interface takes < 2**31")
         self.n = n
         indptr, indices = up.indptr.astype(np.int32), up.indices.astype(np.int32)
         data = np.ascontiguousarray(up.data, dtype=np.float64)

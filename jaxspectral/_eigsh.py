@@ -536,8 +536,9 @@ def eigsh(
         ``"dense"``: full ``eigh`` of ``M^{-1/2} C M^{-1/2}`` (diagonal M) or ``L^{-1} C L^{-T}`` (``M = L L^T``,
         fem mass); O(n^3), for small meshes. ``"shift_invert"``: the host shift-invert solver, ``"block"`` for
         ``k >=`` :data:`BLOCK_MIN_K`, else ``"arpack"``. ``"block"``: thick-restart block Lanczos on
-        ``(C - sigma M)^{-1} M`` with a sparse Cholesky factor (CHOLMOD via ``cholespy``), multi-right-hand-side
-        solves and BLAS-3 orthogonalisation, through a host callback (float64 on the host;
+        ``(C - sigma M)^{-1} M`` with a sparse Cholesky factor (CHOLMOD from ``cholespy``), multi-right-hand-side
+        solves and BLAS-3 orthogonalisation on the host threads (``$JAXSPECTRAL_SOLVE_THREADS``, default the
+        usable cores up to 4), through a host callback (float64 on the host;
         :mod:`jaxspectral._block_eigsh`); warm-startable with ``x0``. ``"arpack"``: SciPy ``eigsh(C, k, M, sigma)``
         (ARPACK, single-vector Lanczos) with the same factor as ``OPinv``, the previous shift-invert path.
         ``"lobpcg"``: the JAX LOBPCG solver (runs on any device; warm-startable with ``x0``). ``"auto"``: dense

@@ -6,7 +6,8 @@ iteration touches per step (the iterate, residual, direction, preconditioned res
 one scratch) lives in six (n, k) buffers allocated once: products write into them (CSR products through SciPy's
 ``csr_matvecs`` kernel, the projections and deflations as in-place GEMM updates, the solves into a given output),
 so an iteration allocates no (n, c) array. Converged columns leave the block: the buffers are then read as
-narrower (n, c') arrays.
+narrower (n, c') arrays. From 16384 rows on, the products run in row parts on the host threads
+(:func:`jaxspectral._cholmod.solve_threads`) and the solves in column chunks (:mod:`jaxspectral._cholmod`).
 
 Why: at 115k vertices (k = 50, an HKS loss) the allocating version spent 2.5-4.2 of its 8-9.5 s in the kernel,
 faulting in fresh pages for its (n, c) temporaries (above glibc's mmap threshold every one of them is a new
@@ -15,12 +16,15 @@ mapping), on the 2-core development VM where a first touch costs up to ~10 ms pe
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import scipy.sparse
 from scipy.linalg.blas import dgemm
+
+from . import _cholmod
 
 try:  # SciPy's CSR times dense-block kernel, accumulating into a given output (public since SciPy 0.x, unexported)
     from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
@@ -50,6 +54,59 @@ def _sub_left(x: np.ndarray, B: np.ndarray, s: np.ndarray) -> None:
     out = dgemm(-1.0, np.asfortranarray(s), B.T, 1.0, x.T, trans_a=1, overwrite_c=True)
     if not np.shares_memory(out, x):  # the wrapper copied (it does not for a C-ordered float64 x)
         x.T[...] = out
+
+
+_PAR_MIN_ROWS = 16384  # fewer rows: one thread (the hand-offs would cost more than the parts gain)
+
+
+class _Rows:
+    """Row parts of the iteration's tall work on the host threads (:func:`jaxspectral._cholmod.solve_threads`):
+    the CSR products (SciPy's kernel releases the GIL: 115k rows x 50 columns, 24 -> 16 ms on 2 threads), the
+    projections' and deflations' GEMMs (NumPy's ``matmul`` releases it). The (n, *) updates go through the
+    scratch block, so no part allocates an (n, c) array."""
+
+    def __init__(self, n: int, threads: int):
+        self.t = max(1, threads)
+        self.parts = [(n * i // self.t, n * (i + 1) // self.t) for i in range(self.t)]
+
+    def run(self, fn) -> list:
+        """``[fn(i, lo, hi) for each part]``, the first on the calling thread."""
+        if self.t == 1:
+            return [fn(0, *self.parts[0])]
+        pool = _cholmod._pool(self.t - 1)
+        futures = [pool.submit(fn, i, lo, hi) for i, (lo, hi) in enumerate(self.parts) if i]
+        first = fn(0, *self.parts[0])
+        return [first] + [f.result() for f in futures]
+
+    def sum(self, fn) -> np.ndarray:
+        return functools.reduce(np.add, self.run(fn))
+
+    def rows_of(self, A: Any) -> list:
+        """``A``'s row blocks (a CSR matrix sliced once, a diagonal's vector), one per part."""
+        if self.t == 1:
+            return [A]
+        d = getattr(A, "d", None)
+        if d is not None:
+            return [_Diag(d[lo:hi]) for lo, hi in self.parts]
+        if scipy.sparse.issparse(A):
+            A = scipy.sparse.csr_matrix(A)
+            return [A[lo:hi] for lo, hi in self.parts]
+        return [_RowsOf(A, lo, hi) for lo, hi in self.parts]
+
+
+class _Diag:
+    def __init__(self, d: np.ndarray):
+        self.d = d
+
+
+class _RowsOf:
+    """Rows ``lo:hi`` of ``A @ x`` for an operator without row slicing (computed whole)."""
+
+    def __init__(self, A: Any, lo: int, hi: int):
+        self.A, self.lo, self.hi = A, lo, hi
+
+    def __matmul__(self, x: np.ndarray) -> np.ndarray:
+        return (self.A @ x)[self.lo:self.hi]
 
 
 class _Blocks:
@@ -86,6 +143,7 @@ def projected_cg_host(
     tol: float,
     maxiter: int,
     deflation: np.ndarray | None = None,
+    threads: int | None = None,
 ) -> tuple[np.ndarray, int, np.ndarray]:
     """NumPy twin of :func:`jaxspectral._eigvjp.projected_cg` (the same iteration, float64) for a host
     preconditioner.
@@ -109,6 +167,9 @@ def projected_cg_host(
         Iteration cap.
     deflation : (n, g) array, optional
         Next Ritz vectors; the directions are kept A-orthogonal to them (deflated CG).
+    threads : int, optional
+        Host threads for the row parts of the products (default :func:`jaxspectral._cholmod.solve_threads`
+        from 16384 rows on, else 1); the result is the same up to the order of floating-point sums.
 
     Returns
     -------
@@ -120,20 +181,52 @@ def projected_cg_host(
     evals = np.asarray(evals, np.float64)
     U = np.ascontiguousarray(evecs, np.float64)
     n, k = U.shape
+    if threads is None:
+        threads = _cholmod.solve_threads() if n >= _PAR_MIN_ROWS else 1
+    rows = _Rows(n, threads)
+    par = rows.t > 1
     MU = np.ascontiguousarray(_matmul_into(M, U, np.empty_like(U)))
-
-    def proj(x):  # x -= U (MU^T x), in place
-        _sub_left(x, U, MU.T @ x)
-        return x
-
     B = _Blocks(n, k)
     W, R, P, Z, AP, T = range(6)
 
+    def sub_left(x, Bm, s):  # x -= Bm @ s in place, (n, c) C-ordered x (never the scratch block T)
+        if not par:
+            _sub_left(x, Bm, s)
+            return
+        # T holds no live data between the operator's products and the updates that use it
+        tmp = B.view(T, x.shape[1]) if x.shape[1] <= k else np.empty_like(x)
+
+        def part(i, lo, hi):
+            np.matmul(Bm[lo:hi], s, out=tmp[lo:hi])
+            np.subtract(x[lo:hi], tmp[lo:hi], out=x[lo:hi])
+
+        rows.run(part)
+
+    def tn(A, x):  # A^T x for (n, *) arrays
+        return A.T @ x if not par else rows.sum(lambda i, lo, hi: A[lo:hi].T @ x[lo:hi])
+
+    def proj(x):  # x -= U (MU^T x), in place
+        sub_left(x, U, tn(MU, x))
+        return x
+
+    C_rows, M_rows = rows.rows_of(C), rows.rows_of(M)
+
     def op(x, lam, out):  # out = C x - (M x) diag(lam)
-        _matmul_into(C, x, out)
-        tmp = _matmul_into(M, x, B.view(T))
-        tmp *= lam[None, :]
-        out -= tmp
+        tmp = B.view(T)
+
+        def part(i, lo, hi):
+            _matmul_into(C_rows[i], x, out[lo:hi])
+            _matmul_into(M_rows[i], x if not isinstance(M_rows[i], _Diag) else x[lo:hi], tmp[lo:hi])
+            tmp[lo:hi] *= lam[None, :]
+            out[lo:hi] -= tmp[lo:hi]
+
+        if par:
+            rows.run(part)
+        else:
+            _matmul_into(C, x, out)
+            _matmul_into(M, x, tmp)
+            tmp *= lam[None, :]
+            out -= tmp
         return out
 
     b = np.asarray(rhs, np.float64)
@@ -160,10 +253,10 @@ def projected_cg_host(
             return np.einsum("kgh,hk->gk", E_inv[cols], y)
 
         def deflate_from(x, z, cols):  # x -= Z E_i^{-1} Z^T A_i z_i: the A_i-orthogonal projection of z on span(Z)
-            _sub_left(x, Zd, coef(CZ.T @ z - (MZ.T @ z) * evals[None, cols], cols))
+            sub_left(x, Zd, coef(tn(CZ, z) - tn(MZ, z) * evals[None, cols], cols))
 
         allc = np.arange(k)
-        _sub_left(w, Zd, -coef(Zd.T @ b, allc))  # w = Z E^{-1} Z^T b
+        sub_left(w, Zd, -coef(tn(Zd, b), allc))  # w = Z E^{-1} Z^T b
         r -= op(w, evals, B.view(AP))
         r[:, ~live] = 0.0
         rnorm = np.linalg.norm(r, axis=0)

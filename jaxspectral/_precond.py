@@ -373,7 +373,7 @@ class FactorizedPreconditioner(eqx.Module):
 
     Notes
     -----
-    A supernodal Cholesky factor (CHOLMOD, from the ``cholespy`` wheel) when installed, else SciPy's SuperLU in
+    A sparse Cholesky factor (CHOLMOD, from the ``cholespy`` wheel) when installed, else SciPy's SuperLU in
     symmetric mode with a minimum-degree ordering of ``A + A^T`` (``jaxspectral._factor.factorize_spd``).
     The factor is freed when the object returned by :meth:`build` is garbage collected; copies made by
     ``jit`` flattening share its key but do not keep it alive. Applying it inside ``jit`` is a host callback

@@ -275,3 +275,32 @@ def test_host_threads_give_the_same_pairs(torus, mass, monkeypatch):
     # the torus's double eigenvalues: compare the spanned subspaces of the 21 wanted vectors
     P = a.evecs[:, :21].T @ (Ms @ b.evecs[:, :21])
     np.testing.assert_allclose(np.linalg.svd(P, compute_uv=False), 1.0, atol=1e-8)
+
+
+@pytest.mark.parametrize("mass", ["lumped", "fem"])
+def test_host_cg_row_parts_same_solution(torus, mass):
+    """The host CG with its products in row parts on several threads: the iterations and solution of one thread
+    (deflated and not, a zero column included)."""
+    from jaxspectral._eigsh import _Diagonal
+    from jaxspectral._factor import factorize_spd
+    from jaxspectral._host_cg import projected_cg_host
+
+    C, M = js.laplacian(torus, mass=mass)
+    Cs, Ms = C.to_scipy().tocsr(), M.to_scipy().tocsr()
+    r = block_shift_invert(Cs, Ms, 16, -0.01, res_shift=1.0, tol=1e-10)
+    gaps = np.diff(r.evals[:16]) / r.evals[1:16]
+    k = 10 + int(np.argmax(gaps[9:] > 0.01))  # the torus's pairs come in clusters: k ends one
+    lam, U, Z = r.evals[:k], np.ascontiguousarray(r.evecs[:, :k]), np.ascontiguousarray(r.evecs[:, k:])
+    rng = np.random.default_rng(0)
+    rhs = rng.standard_normal(U.shape)
+    rhs -= Ms @ (U @ (U.T @ rhs))
+    rhs[:, 5] = 0.0
+    f = factorize_spd((Cs + 0.01 * Ms).tocsr())
+    Mh = _Diagonal(Ms.diagonal()) if mass == "lumped" else Ms
+    for defl in (None, Z):
+        ref, it1, ok1 = projected_cg_host(Cs, Mh, lam, U, rhs, f.solve, 1e-10, 300, defl, threads=1)
+        for t in (2, 3):
+            got, it2, ok2 = projected_cg_host(Cs, Mh, lam, U, rhs, f.solve, 1e-10, 300, defl, threads=t)
+            assert it2 == it1 and ok2.all() and ok1.all()
+            np.testing.assert_allclose(got, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
+            assert not got[:, 5].any()

@@ -95,3 +95,26 @@ def test_binding_used_where_the_direct_path_is_unavailable(shifted, monkeypatch)
 def test_layout_check_rejects_a_wrong_layout(monkeypatch):
     h = _cholmod._CommonHead()  # zeros: not CHOLMOD's defaults
     assert not _cholmod._defaults_match(h)
+
+
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # JAX's warning: this child runs no JAX
+def test_solves_in_a_forked_child(shifted):
+    """A child forked after the host pool started gets a pool of its own (the inherited one has no threads)."""
+    import multiprocessing as mp
+
+    A, lu = shifted
+    f = _cholmod.CholmodFactor(A)
+    b = np.random.default_rng(3).standard_normal((A.shape[0], 8))
+    out = np.empty_like(b)
+    f.solve(b, out, 2)  # the parent's pool exists now
+    ctx = mp.get_context("fork")
+    with ctx.Pool(1) as pool:
+        err = pool.apply_async(_child_solve, (A, b)).get(timeout=60)
+    assert err < 1e-10
+
+
+def _child_solve(A, b):
+    f = _cholmod.CholmodFactor(A)
+    out = np.empty_like(b)
+    f.solve(b, out, 2)
+    return float(np.abs(A @ out - b).max() / np.abs(b).max())
