@@ -279,10 +279,11 @@ class _Space:
         self.d = d if self.diagonal else None
         self.M_csr = None if self.diagonal else scipy.sparse.csr_matrix(M)
 
-    def op(self, U: np.ndarray) -> np.ndarray:
-        """The operator on the block ``U`` (n, b): a Fortran-ordered (n, b) array."""
+    def op(self, U: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """The operator on the block ``U`` (n, b): a Fortran-ordered (n, b) array (``out`` when given, e.g. the
+        basis's next free columns, which must not overlap ``U``)."""
+        W = np.empty(U.shape, order="F") if out is None else out
         if self.factor.binding == "direct":  # any layout in and out: the factor's chunks read U's columns
-            W = np.empty(U.shape, order="F")
             if self.diagonal:
                 out = _HOST.buffer("op", U.shape) if _HOST else np.empty(U.shape, order="F")
                 rhs = np.multiply(self.sq[:, None], U, out=out)
@@ -293,7 +294,6 @@ class _Space:
                 W *= self.sq[:, None]
             return W
         X = self.factor.solve(np.ascontiguousarray(self.sq[:, None] * U if self.diagonal else self.mmul(U)))
-        W = np.empty(X.shape, order="F")
         if self.diagonal:
             np.multiply(self.sq[:, None], X, out=W)
         else:
@@ -322,7 +322,7 @@ def _orthonormalize(W: np.ndarray, space: _Space, rng: np.random.Generator, agai
     zero)."""
     b = W.shape[1]
     R = np.eye(b)
-    Q = W
+    Q = W  # transformed in place (row blocks): no new (n, b) array
     for _ in range(2):
         G = space.ip(Q, Q)
         G = 0.5 * (G + G.T)
@@ -331,10 +331,23 @@ def _orthonormalize(W: np.ndarray, space: _Space, rng: np.random.Generator, agai
         except np.linalg.LinAlgError:
             L = None
         if L is None or np.min(np.abs(np.diag(L))) < 1e-7 * np.sqrt(np.max(np.diag(G))):
-            return _orthonormalize_robust(W, space, rng, against)
-        Q = dgemm(1.0, Q, np.linalg.inv(L).T)  # a b x b triangle: its inverse is cheaper to apply than a solve
+            Qr, Rr = _orthonormalize_robust(Q, space, rng, against)  # Q = W R^{-1}, so W = Qr (Rr R)
+            return Qr, Rr @ R
+        _right_mul(Q, np.linalg.inv(L).T)  # a b x b triangle: its inverse is cheaper to apply than a solve
         R = L.T @ R
     return np.asfortranarray(Q), R
+
+
+def _right_mul(Q: np.ndarray, X: np.ndarray) -> None:
+    """``Q = Q X`` in place for a small square ``X``, one row block at a time (on the host threads)."""
+    host = _split()
+    t = 1 if host is None else host.t
+
+    def part(i, _):
+        for lo in range(i * _ROWS, Q.shape[0], t * _ROWS):
+            Q[lo:lo + _ROWS] = Q[lo:lo + _ROWS] @ X
+
+    _run([(i, None) for i in range(t)], part)
 
 
 def _orthonormalize_robust(W, space, rng, against):
@@ -443,7 +456,7 @@ def block_shift_invert(
         # expand: apply OP to the newest block, orthogonalise against the basis, append
         while m_app < mmax:
             lo, hi = m_app, m_tot
-            W = space.op(V[:, lo:hi])
+            W = space.op(V[:, lo:hi], out=V[:, m_tot:m_tot + b])  # the basis's next free columns
             applied += hi - lo
             Vb = V[:, :m_tot]
             # first pass: the blocks the Krylov relation couples the new one to in exact arithmetic (the previous

@@ -208,9 +208,9 @@ def test_blas_threads_restored_after_a_solve(torus, monkeypatch):
         wide.append(threads())
         return real_tn(X, Y)
 
-    def spy_op(self, U):
+    def spy_op(self, U, out=None):
         narrow.append(threads())
-        return real_op(self, U)
+        return real_op(self, U, out=out)
 
     with threadpoolctl.threadpool_limits(2, user_api="blas"):
         B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=1.0)
