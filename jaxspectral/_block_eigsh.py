@@ -150,7 +150,8 @@ class _BlasThreads:
 
 _THREADS: _BlasThreads | None = None
 
-_PAR_MIN_ROWS = 16384  # fewer rows: the tall products stay on the calling thread (a hand-off costs ~50 us)
+_PAR_MIN_ROWS = 4096  # fewer rows: the tall products stay on the calling thread (a hand-off costs ~50 us; cat,
+# 7207 rows, k = 100: 0.354 s with row parts against 0.418 s without, default threads, 2026-12-25)
 
 
 class _Host:

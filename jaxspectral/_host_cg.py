@@ -6,7 +6,7 @@ iteration touches per step (the iterate, residual, direction, preconditioned res
 one scratch) lives in six (n, k) buffers allocated once: products write into them (CSR products through SciPy's
 ``csr_matvecs`` kernel, the projections and deflations as in-place GEMM updates, the solves into a given output),
 so an iteration allocates no (n, c) array. Converged columns leave the block: the buffers are then read as
-narrower (n, c') arrays. From 16384 rows on, the products run in row parts on the host threads
+narrower (n, c') arrays. From 4096 rows on, the products run in row parts on the host threads
 (:func:`jaxspectral._cholmod.solve_threads`) and the solves in column chunks (:mod:`jaxspectral._cholmod`).
 
 Why: at 115k vertices (k = 50, an HKS loss) the allocating version spent 2.5-4.2 of its 8-9.5 s in the kernel,
@@ -56,7 +56,7 @@ def _sub_left(x: np.ndarray, B: np.ndarray, s: np.ndarray) -> None:
         x.T[...] = out
 
 
-_PAR_MIN_ROWS = 16384  # fewer rows: one thread (the hand-offs would cost more than the parts gain)
+_PAR_MIN_ROWS = 4096  # fewer rows: one thread (the hand-offs would cost more than the parts gain)
 
 
 class _Rows:
@@ -169,7 +169,7 @@ def projected_cg_host(
         Next Ritz vectors; the directions are kept A-orthogonal to them (deflated CG).
     threads : int, optional
         Host threads for the row parts of the products (default :func:`jaxspectral._cholmod.solve_threads`
-        from 16384 rows on, else 1); the result is the same up to the order of floating-point sums.
+        from 4096 rows on, else 1); the result is the same up to the order of floating-point sums.
 
     Returns
     -------
