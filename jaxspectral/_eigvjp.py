@@ -77,7 +77,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._host_cg import projected_cg_host
+from ._host_cg import RESIDUAL_GATE, projected_cg_host
 from ._sparse import SymmetricSparse
 
 __all__ = [
@@ -127,7 +127,12 @@ def projected_cg(
 
     ``rhs`` must satisfy ``evecs^T rhs = 0``. Preconditioned CG with the projection ``I - evecs evecs^T M``
     applied to the preconditioned residual; each column stops when its residual falls below ``tol`` times its
-    right-hand side norm.
+    right-hand side norm. Within ``RESIDUAL_GATE`` times that threshold the residual is measured after the
+    projection ``I - M evecs evecs^T`` (onto the range the system lives in): with eigenvectors that are exact to
+    the forward solver's tolerance only, the residual keeps a component along ``M evecs`` that no iteration can
+    reduce (it is zero for exact ones). Measured: LOBPCG eigenpairs with residuals 8.4e-10, an ellipsoid's column
+    next to a 0.24% cluster stalled at that floor above ``tol = 1e-10`` and diverged to 2e-5 by 300 iterations,
+    while its projected residual was below 7.5e-11 after 17.
 
     ``deflation`` (n, g), optional: vectors spanning (approximately) the next eigenvectors, ``lambda_{k+1}``
     onwards (the guard Ritz vectors of the forward solve). Deflated CG (Saad, Yeung, Erhel and Guyomarc'h, SIAM J.
@@ -145,6 +150,13 @@ def projected_cg(
 
     def op(x):
         return C @ x - (M @ x) * evals[None, :]
+
+    m_evecs = M @ evecs
+
+    def rnorm(r):  # the residual's norm, projected near the threshold (see above)
+        n0 = jnp.linalg.norm(r, axis=0)
+        pn = jnp.linalg.norm(r - m_evecs @ (evecs.T @ r), axis=0)
+        return jnp.where((n0 > thresh) & (n0 <= RESIDUAL_GATE * thresh), pn, n0)
 
     def prec(r):
         return proj(r if preconditioner is None else preconditioner(r))
@@ -183,11 +195,11 @@ def projected_cg(
 
     def cond(state):
         _, r, _, _, _, it = state
-        return (it < maxiter) & jnp.any(jnp.linalg.norm(r, axis=0) > thresh)
+        return (it < maxiter) & jnp.any(rnorm(r) > thresh)
 
     def body(state):
         w, r, p, z, rz, it = state
-        active = jnp.linalg.norm(r, axis=0) > thresh
+        active = rnorm(r) > thresh
         ap = op(p)
         pap = jnp.sum(p * ap, axis=0)
         alpha = jnp.where(active & (pap > 0), rz / jnp.where(pap > 0, pap, 1.0), 0.0)
@@ -200,7 +212,7 @@ def projected_cg(
         return w, r, p, z, rz_new, it + 1
 
     w, r, _, _, _, it = jax.lax.while_loop(cond, body, (w, r, p, z, rz, jnp.asarray(0)))
-    return proj(w), it, jnp.linalg.norm(r, axis=0) <= thresh
+    return proj(w), it, rnorm(r) <= thresh
 
 
 def _zero_cotangent(x: Any) -> Any:

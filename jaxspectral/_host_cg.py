@@ -56,6 +56,9 @@ def _sub_left(x: np.ndarray, B: np.ndarray, s: np.ndarray) -> None:
         x.T[...] = out
 
 
+RESIDUAL_GATE = 100.0  # residuals within this factor of the threshold are measured projected (see
+# jaxspectral._eigvjp.projected_cg)
+
 _PAR_MIN_ROWS = 4096  # fewer rows: one thread (the hand-offs would cost more than the parts gain)
 
 
@@ -211,6 +214,15 @@ def projected_cg_host(
 
     C_rows, M_rows = rows.rows_of(C), rows.rows_of(M)
 
+    def rnorms(r, th):  # the residuals' norms, projected near the threshold (as jaxspectral._eigvjp.projected_cg)
+        rn = np.sqrt(np.einsum("ij,ij->j", r, r))
+        near = np.flatnonzero((rn > th) & (rn <= RESIDUAL_GATE * th))
+        if near.size:
+            rs = r[:, near]
+            rs -= MU @ (U.T @ rs)
+            rn[near] = np.sqrt(np.einsum("ij,ij->j", rs, rs))
+        return rn
+
     def op(x, lam, out):  # out = C x - (M x) diag(lam)
         tmp = B.view(T)
 
@@ -259,7 +271,7 @@ def projected_cg_host(
         sub_left(w, Zd, -coef(tn(Zd, b), allc))  # w = Z E^{-1} Z^T b
         r -= op(w, evals, B.view(AP))
         r[:, ~live] = 0.0
-        rnorm = np.linalg.norm(r, axis=0)
+        rnorm = rnorms(r, thresh)
     else:
         def deflate_from(x, z, cols):
             return None
@@ -288,7 +300,7 @@ def projected_cg_host(
         w += np.multiply(p, alpha[None, :], out=tmp)
         r -= np.multiply(ap, alpha[None, :], out=tmp)
         it += 1
-        rn = np.sqrt(np.einsum("ij,ij->j", r, r))
+        rn = rnorms(r, thresh[cols])
         rnorm[cols[going]] = rn[going]  # converged columns kept in the block do not move (alpha = beta = 0)
         going &= rn > thresh[cols]
         if not going.any():
