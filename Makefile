@@ -25,12 +25,11 @@ venv: $(VENV)/.installed
 demo: $(VENV)/.installed
 	$(BIN)/jaxspectral demo
 
-# one BLAS thread and one host solve thread per test process: pytest imports numpy (via the pyproject warning
-# filter) before conftest.py could set it, and two xdist workers with two threads each oversubscribe a 2-core
-# machine (the tests of the host threads set their counts themselves)
+# one BLAS thread per test process: pytest imports numpy (via the pyproject warning filter) before conftest.py
+# could set it, and two xdist workers with two OpenBLAS threads each oversubscribe a 2-core machine
 test: $(VENV)/.installed-test
 	$(BIN)/python -m ruff check jaxspectral tests benchmarks
-	OPENBLAS_NUM_THREADS=1 JAXSPECTRAL_SOLVE_THREADS=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
+	OPENBLAS_NUM_THREADS=1 $(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # torch-based oracles (largesteps, geomfum): the oracle extra (torch 2.13.0, several hundred MB) and the tests marked oracle
 $(VENV)/.installed-oracle: $(BIN)/python pyproject.toml
