@@ -180,19 +180,25 @@ _HOST: _Host | None = None
 
 
 def _run(parts: list, fn) -> list:
-    """``[fn(*part) for part in parts]``, the first part on the calling thread, the others on the host pool."""
-    if len(parts) == 1:
-        return [fn(*parts[0])]
-    pool = _cholmod._pool(len(parts) - 1)
-    futures = [pool.submit(fn, *p) for p in parts[1:]]
-    first = fn(*parts[0])
-    return [first] + [f.result() for f in futures]
+    """``[fn(*part) for part in parts]`` on the host threads (:func:`jaxspectral._cholmod.run_parts`)."""
+    return _cholmod.run_parts(fn, parts)
 
 
 def _split() -> _Host | None:
     """The solve's host threads when there are several, else None."""
     h = _HOST
     return h if h is not None and h.t > 1 else None
+
+
+def _row_blocks(n: int, fn) -> list:
+    """``[fn(lo, hi) for each row block of _ROWS rows]``, the blocks dealt in turn to the solve's host threads."""
+    host = _split()
+    t = 1 if host is None else host.t
+
+    def part(i):
+        return [fn(lo, min(lo + _ROWS, n)) for lo in range(i * _ROWS, n, t * _ROWS)]
+
+    return [r for rs in _run([(i,) for i in range(t)], part) for r in rs]
 
 
 def _narrow_blas(f):
@@ -284,21 +290,16 @@ class _Space:
         """The operator on the block ``U`` (n, b): a Fortran-ordered (n, b) array (``out`` when given, e.g. the
         basis's next free columns, which must not overlap ``U``)."""
         W = np.empty(U.shape, order="F") if out is None else out
-        if self.factor.binding == "direct":  # any layout in and out: the factor's chunks read U's columns
-            if self.diagonal:
-                out = _HOST.buffer("op", U.shape) if _HOST else np.empty(U.shape, order="F")
-                rhs = np.multiply(self.sq[:, None], U, out=out)
-            else:
-                rhs = self.mmul(U)
-            self.factor.solve(rhs, out=W)
-            if self.diagonal:
-                W *= self.sq[:, None]
-            return W
-        X = self.factor.solve(np.ascontiguousarray(self.sq[:, None] * U if self.diagonal else self.mmul(U)))
         if self.diagonal:
-            np.multiply(self.sq[:, None], X, out=W)
+            rhs = np.multiply(self.sq[:, None], U, out=_HOST.buffer("op", U.shape) if _HOST else None)
         else:
-            W[:] = X
+            rhs = self.mmul(U)
+        if self.factor.binding == "direct":  # any layout in and out: the factor's chunks read the columns
+            self.factor.solve(rhs, out=W)
+        else:  # the binding and SuperLU take C-ordered blocks
+            W[:] = self.factor.solve(np.ascontiguousarray(rhs))
+        if self.diagonal:
+            W *= self.sq[:, None]
         return W
 
     def ip(self, X: np.ndarray, Y: np.ndarray) -> np.ndarray:
@@ -341,14 +342,11 @@ def _orthonormalize(W: np.ndarray, space: _Space, rng: np.random.Generator, agai
 
 def _right_mul(Q: np.ndarray, X: np.ndarray) -> None:
     """``Q = Q X`` in place for a small square ``X``, one row block at a time (on the host threads)."""
-    host = _split()
-    t = 1 if host is None else host.t
 
-    def part(i, _):
-        for lo in range(i * _ROWS, Q.shape[0], t * _ROWS):
-            Q[lo:lo + _ROWS] = Q[lo:lo + _ROWS] @ X
+    def block(lo, hi):
+        Q[lo:hi] = Q[lo:hi] @ X
 
-    _run([(i, None) for i in range(t)], part)
+    _row_blocks(Q.shape[0], block)
 
 
 def _orthonormalize_robust(W, space, rng, against):
@@ -597,18 +595,12 @@ def _ritz(T, V, space: _Space, m_app: int, m_tot: int, which, sigma: float, res_
     if rows is not None:  # eigenvectors of mesh Laplacians are spread out: a row sample estimates the norm
         my = np.sqrt(V.shape[0] / rows.size) * np.linalg.norm((V[rows, :m_app] @ S) * space.sq[rows, None], axis=0)
     elif space.diagonal:
-        host = _split()
-        t = 1 if host is None else host.t
+        def block(lo, hi):
+            Yc = V[lo:hi, :m_app] @ S
+            Yc *= space.sq[lo:hi, None]
+            return np.einsum("ij,ij->j", Yc, Yc)
 
-        def part(i, _):
-            sq2 = np.zeros(S.shape[1])
-            for lo in range(i * _ROWS, V.shape[0], t * _ROWS):
-                Yc = V[lo:lo + _ROWS, :m_app] @ S
-                Yc *= space.sq[lo:lo + _ROWS, None]
-                sq2 += np.einsum("ij,ij->j", Yc, Yc)
-            return sq2
-
-        my = np.sqrt(functools.reduce(np.add, _run([(i, None) for i in range(t)], part)))
+        my = np.sqrt(functools.reduce(np.add, _row_blocks(V.shape[0], block)))
     else:
         my = np.linalg.norm(space.mass_real(V[:, :m_app] @ S), axis=0)
     res_p = (lam - sigma) ** 2 * mr / ((np.abs(lam) + res_shift) * my)
@@ -623,14 +615,11 @@ def _rotate(V: np.ndarray, S: np.ndarray, m: int, p: int) -> None:
     """``V[:, :p] = V[:, :m] @ S[:, :p]`` in place, one row block at a time (each block's rows are read before
     they are written)."""
     Sp = np.asfortranarray(S[:, :p])
-    host = _split()
-    t = 1 if host is None else host.t
 
-    def part(i, _):
-        for lo in range(i * _ROWS, V.shape[0], t * _ROWS):
-            V[lo:lo + _ROWS, :p] = V[lo:lo + _ROWS, :m] @ Sp
+    def block(lo, hi):
+        V[lo:hi, :p] = V[lo:hi, :m] @ Sp
 
-    _run([(i, None) for i in range(t)], part)
+    _row_blocks(V.shape[0], block)
 
 
 def _as_rows(V: np.ndarray, c0: int, c: int) -> np.ndarray:
@@ -679,7 +668,7 @@ def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) 
     A = np.zeros((nconv, nconv))
     Bm = np.zeros((nconv, nconv))
 
-    def gram(i, _):
+    def gram(i):
         lo, hi = parts[i]
         Ai, Bi = np.empty((nconv, nconv)), np.empty((nconv, nconv))
         for (c0, w), Xg in zip(groups, X, strict=True):
@@ -690,24 +679,21 @@ def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) 
                 Bi[r0:r0 + v, c0:c0 + w] = Xr[lo:hi].T @ MX
         return Ai, Bi
 
-    for Ai, Bi in _run([(i, None) for i in range(len(parts))], gram):
+    for Ai, Bi in _run([(i,) for i in range(len(parts))], gram):
         A += Ai
         Bm += Bi
     w_, S = scipy.linalg.eigh(0.5 * (A + A.T), 0.5 * (Bm + Bm.T))
     # the result in the basis's columns kept : 2 kept (free once the solves are done) when there are that many
     out = _as_rows(V, kept, kept) if m_tot >= 2 * kept else np.empty((n, kept))
-    t = len(parts)
+    def combine(lo, hi):
+        acc = out[lo:hi, :nconv]
+        acc[:] = 0.0
+        for (c0, w), Xg in zip(groups, X, strict=True):
+            acc += Xg[lo:hi] @ S[c0:c0 + w]
+        guard = V[lo:hi, nconv:kept]
+        out[lo:hi, nconv:] = guard / sq[lo:hi, None] if space.diagonal else guard
 
-    def combine(i, _):
-        for lo in range(i * _ROWS, n, t * _ROWS):
-            acc = out[lo:lo + _ROWS, :nconv]
-            acc[:] = 0.0
-            for (c0, w), Xg in zip(groups, X, strict=True):
-                acc += Xg[lo:lo + _ROWS] @ S[c0:c0 + w]
-            guard = V[lo:lo + _ROWS, nconv:kept]
-            out[lo:lo + _ROWS, nconv:] = guard / sq[lo:lo + _ROWS, None] if space.diagonal else guard
-
-    _run([(i, None) for i in range(t)], combine)
+    _row_blocks(n, combine)
     return w_, out
 
 

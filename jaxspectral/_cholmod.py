@@ -178,6 +178,15 @@ def _pool(workers: int) -> concurrent.futures.ThreadPoolExecutor:
         return _POOL
 
 
+def run_parts(fn, parts: list[tuple]) -> list:
+    """``[fn(*p) for p in parts]``: the first part on the calling thread, the others at once on the host pool."""
+    if len(parts) == 1:
+        return [fn(*parts[0])]
+    futures = [_pool(len(parts) - 1).submit(fn, *p) for p in parts[1:]]
+    first = fn(*parts[0])
+    return [first] + [f.result() for f in futures]
+
+
 _CHUNK = 4  # columns per cholmod_solve2 call: the simplicial solve works on 4 at a time (115k vertices, one thread:
 # 15.3 / 8.8 / 5.8 / 5.6 / 5.4 ms per column at 1 / 2 / 4 / 8 / 16 columns), and the workspaces stay (n, 4)
 
@@ -191,6 +200,7 @@ class _Slot:
         self.lib = lib
         self.common = ct.create_string_buffer(_COMMON_BYTES)
         lib.cholmod_start(self.common)
+        _CommonHead.from_buffer(self.common).print = 0  # failures are raised here, not printed to stderr
         self.handles: dict[int, tuple] = {}
         self.buf: np.ndarray | None = None
 
@@ -235,11 +245,11 @@ class CholmodFactor:
     meets a non-positive pivot. Not for concurrent use from several threads on the same factor: calls are
     serialised by a lock."""
 
-    def __init__(self, a: scipy.sparse.spmatrix, supernodal: bool = False):
+    def __init__(self, a: scipy.sparse.spmatrix):
         lib, why = _library()
         if lib is None:
             raise RuntimeError(f"the direct CHOLMOD path is unavailable: {why}")
-        self._init(lib, a, supernodal)
+        self._init(lib, a)
 
     @classmethod
     def _create(cls, lib, a) -> CholmodFactor:
@@ -247,7 +257,7 @@ class CholmodFactor:
         self._init(lib, a)
         return self
 
-    def _init(self, lib, a, supernodal: bool = False) -> None:
+    def _init(self, lib, a) -> None:
         self._lib = lib
         self._factor = None
         self._slots: list[_Slot] = []
@@ -267,9 +277,8 @@ class CholmodFactor:
         common = _Slot(lib)
         self._slots.append(common)
         h = _CommonHead.from_buffer(common.common)
-        if not supernodal:
-            h.supernodal = _SIMPLICIAL
-            h.final_ll = 1
+        h.supernodal = _SIMPLICIAL
+        h.final_ll = 1
         f = lib.cholmod_analyze(ct.byref(S), common.common)
         if not f:
             raise MemoryError("cholmod_analyze failed")
@@ -295,15 +304,8 @@ class CholmodFactor:
                 raise RuntimeError("the factor has been freed")
             while len(self._slots) < groups:
                 self._slots.append(_Slot(self._lib))
-            if groups == 1:
-                self._slots[0].solve(self._factor, self.n, b, out, chunks)
-                return
-            pool = _pool(groups - 1)
-            futures = [pool.submit(self._slots[g].solve, self._factor, self.n, b, out, chunks[g::groups])
-                       for g in range(1, groups)]
-            self._slots[0].solve(self._factor, self.n, b, out, chunks[0::groups])
-            for fu in futures:
-                fu.result()
+            run_parts(lambda g: self._slots[g].solve(self._factor, self.n, b, out, chunks[g::groups]),
+                      [(g,) for g in range(groups)])
 
     def free(self) -> None:
         """Release CHOLMOD's memory (also on garbage collection)."""

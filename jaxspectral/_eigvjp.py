@@ -194,12 +194,12 @@ def projected_cg(
     rz = jnp.sum(r * z, axis=0)
 
     def cond(state):
-        _, r, _, _, _, it = state
-        return (it < maxiter) & jnp.any(rnorm(r) > thresh)
+        *_, rn, it = state
+        return (it < maxiter) & jnp.any(rn > thresh)
 
     def body(state):
-        w, r, p, z, rz, it = state
-        active = rnorm(r) > thresh
+        w, r, p, z, rz, rn, it = state
+        active = rn > thresh
         ap = op(p)
         pap = jnp.sum(p * ap, axis=0)
         alpha = jnp.where(active & (pap > 0), rz / jnp.where(pap > 0, pap, 1.0), 0.0)
@@ -209,10 +209,10 @@ def projected_cg(
         rz_new = jnp.sum(r * z, axis=0)
         beta = jnp.where(active & (rz != 0), rz_new / jnp.where(rz != 0, rz, 1.0), 0.0)
         p = z - deflate(z) + p * beta[None, :]
-        return w, r, p, z, rz_new, it + 1
+        return w, r, p, z, rz_new, rnorm(r), it + 1
 
-    w, r, _, _, _, it = jax.lax.while_loop(cond, body, (w, r, p, z, rz, jnp.asarray(0)))
-    return proj(w), it, rnorm(r) <= thresh
+    w, _, _, _, _, rn, it = jax.lax.while_loop(cond, body, (w, r, p, z, rz, rnorm(r), jnp.asarray(0)))
+    return proj(w), it, rn <= thresh
 
 
 def _zero_cotangent(x: Any) -> Any:

@@ -142,17 +142,12 @@ def factorize_spd(a: scipy.sparse.spmatrix, method: str = "auto") -> HostFactor:
         return _superlu(a)
     if _cholespy is None:
         raise ImportError(f"method={method!r} needs the 'cholespy' package (pip install cholespy)")
-    if method != "cholespy" and _cholmod.available():
-        try:
-            return HostFactor("cholmod", n, _cholmod.CholmodFactor(a), binding="direct")
-        except ValueError:  # "Matrix is not positive definite!"
-            if method == "cholmod":
-                raise
-            return _superlu(a)
     try:
+        if method != "cholespy" and _cholmod.available():
+            return HostFactor("cholmod", n, _cholmod.CholmodFactor(a), binding="direct")
         impl = _cholespy.CholeskySolverD(n, a.indptr.astype(np.int32), a.indices.astype(np.int32),
                                          np.ascontiguousarray(a.data), _cholespy.MatrixType.CSR)
-    except ValueError:  # "Matrix is not positive definite!"
+    except ValueError:  # "Matrix is not positive definite!" (both paths)
         if method != "auto":
             raise
         return _superlu(a)

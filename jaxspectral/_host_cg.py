@@ -74,42 +74,29 @@ class _Rows:
 
     def run(self, fn) -> list:
         """``[fn(i, lo, hi) for each part]``, the first on the calling thread."""
-        if self.t == 1:
-            return [fn(0, *self.parts[0])]
-        pool = _cholmod._pool(self.t - 1)
-        futures = [pool.submit(fn, i, lo, hi) for i, (lo, hi) in enumerate(self.parts) if i]
-        first = fn(0, *self.parts[0])
-        return [first] + [f.result() for f in futures]
+        return _cholmod.run_parts(fn, [(i, lo, hi) for i, (lo, hi) in enumerate(self.parts)])
 
     def sum(self, fn) -> np.ndarray:
         return functools.reduce(np.add, self.run(fn))
 
     def rows_of(self, A: Any) -> list:
-        """``A``'s row blocks (a CSR matrix sliced once, a diagonal's vector), one per part."""
+        """``A``'s row blocks (a sparse matrix as CSR sliced once, a diagonal's vector), one per part."""
         if self.t == 1:
             return [A]
         d = getattr(A, "d", None)
         if d is not None:
             return [_Diag(d[lo:hi]) for lo, hi in self.parts]
-        if scipy.sparse.issparse(A):
-            A = scipy.sparse.csr_matrix(A)
-            return [A[lo:hi] for lo, hi in self.parts]
-        return [_RowsOf(A, lo, hi) for lo, hi in self.parts]
+        A = scipy.sparse.csr_matrix(A)
+        return [A[lo:hi] for lo, hi in self.parts]
+
+
+def _row_sliceable(A: Any) -> bool:
+    return getattr(A, "d", None) is not None or scipy.sparse.issparse(A)
 
 
 class _Diag:
     def __init__(self, d: np.ndarray):
         self.d = d
-
-
-class _RowsOf:
-    """Rows ``lo:hi`` of ``A @ x`` for an operator without row slicing (computed whole)."""
-
-    def __init__(self, A: Any, lo: int, hi: int):
-        self.A, self.lo, self.hi = A, lo, hi
-
-    def __matmul__(self, x: np.ndarray) -> np.ndarray:
-        return (self.A @ x)[self.lo:self.hi]
 
 
 class _Blocks:
@@ -186,6 +173,8 @@ def projected_cg_host(
     n, k = U.shape
     if threads is None:
         threads = _cholmod.solve_threads() if n >= _PAR_MIN_ROWS else 1
+    if not (_row_sliceable(C) and _row_sliceable(M)):  # another operator: its products stay whole
+        threads = 1
     rows = _Rows(n, threads)
     par = rows.t > 1
     MU = np.ascontiguousarray(_matmul_into(M, U, np.empty_like(U)))

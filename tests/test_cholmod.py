@@ -59,11 +59,12 @@ def test_concurrent_callers_share_a_factor(shifted):
         np.testing.assert_allclose(o, lu.solve(b), rtol=1e-10, atol=1e-12)
 
 
-def test_not_positive_definite_and_freed():
+def test_not_positive_definite_and_freed(capfd):
     A = scipy.sparse.csr_matrix(np.array([[1.0, 2.0, 0.0], [2.0, 1.0, 0.0], [0.0, 0.0, 1.0]]))
     with pytest.raises(ValueError, match="not positive definite"):
         _cholmod.CholmodFactor(A)
     assert _factor.factorize_spd(A).kind == "superlu"  # auto falls back to LU
+    assert "CHOLMOD" not in capfd.readouterr().err  # raised, not also printed by the library
     with pytest.raises(ValueError, match="not positive definite"):
         _factor.factorize_spd(A, method="cholmod")
     f = _cholmod.CholmodFactor(scipy.sparse.eye(3, format="csr"))
