@@ -16,13 +16,16 @@ against the basis in row parts (NumPy's ``matmul`` releases the GIL), the in-pla
 Gram matrices in row blocks. Each part runs on one BLAS thread; with one host thread the tall products use the
 configured BLAS threads instead (:class:`_BlasThreads`).
 
-Orthogonalisation. Block products of width 8 against the basis are bound by memory bandwidth (16 columns cost 1.2x
-8), so the cost is the number of reads of the basis. A first pass against the blocks the Krylov relation couples the
-new block to (the previous block and itself; the whole basis for a cycle's first block) removes the large
-components; one classical Gram-Schmidt pass against the whole basis follows, and a second one only when that pass
-cancelled more than the DGKS ratio (ARPACK's criterion; 22-35% of the blocks on the cat). Two full reads per block
-instead of four for classical Gram-Schmidt twice: the cat's block solver took 0.50 / 0.54x the CHOLMOD peer's CPU
-time at k = 100 / 200, against 0.93 / 0.98x.
+Orthogonalisation (:func:`_extend`). Block products of width 8 against the basis are bound by memory bandwidth (16
+columns cost 1.2x 8), so the cost is the number of reads of the basis. A first pass against the blocks the Krylov
+relation couples the new block to (the previous block and itself) removes the large components. One read of the
+whole basis then measures what is left, ``V^T W``, together with the block's own Gram matrix, and only the column
+ranges whose coefficients in the normalised block are above ``eta = tol / 10`` are subtracted: the first blocks
+(the converged directions of the largest ``theta``, where ``OP`` amplifies the loss of orthogonality most) and the
+few blocks before the first pass's. The basis stays orthogonal to ``eta``, far inside the semi-orthogonality
+(``sqrt(eps)``) under which the Ritz values of the projected matrix are those of the projection to working
+precision (Simon's analysis of partial reorthogonalisation). Cat, k = 100: 13.4k basis columns read against 21.7k
+for classical Gram-Schmidt with the DGKS test after the first pass (115k: 13.1k against 20.6k).
 
 Convergence inside a cycle. The wanted pairs of a mesh converge in one cycle (cat: 384 / 624 basis columns at
 k = 100 / 200), so the cycle stops growing its basis once they have: cheap probes of the last wanted pairs at
@@ -54,7 +57,7 @@ from typing import NamedTuple
 import numpy as np
 import scipy.linalg
 import scipy.sparse
-from scipy.linalg.blas import dgemm
+from scipy.linalg.blas import dgemm, dtrsm
 
 from . import _cholmod
 from ._factor import HostFactor, factorize_spd
@@ -62,6 +65,7 @@ from ._factor import HostFactor, factorize_spd
 __all__ = ["BlockResult", "block_shift_invert", "block_params"]
 
 _REORTH = 1.0 / 0.717  # DGKS: a second Gram-Schmidt pass when the first cancelled more than this ratio
+_ETA_MAX = 1e-8  # the largest loss of orthogonality a new block may bring into the basis (about sqrt(eps))
 
 
 class BlockResult(NamedTuple):
@@ -184,15 +188,23 @@ def _run(parts: list, fn) -> list:
     return _cholmod.run_parts(fn, parts)
 
 
-def _split() -> _Host | None:
-    """The solve's host threads when there are several, else None."""
+def _split(work: int | None = None) -> _Host | None:
+    """The solve's host threads when there are several (and ``work``, the entries an operation reads, is at least
+    ``_PAR_MIN_WORK``), else None."""
     h = _HOST
+    if work is not None and work < _PAR_MIN_WORK:
+        return None
     return h if h is not None and h.t > 1 else None
 
 
-def _row_blocks(n: int, fn) -> list:
+_PAR_MIN_WORK = 500_000  # entries an operation reads below which it stays on the calling thread (a hand-off to the
+# pool costs 0.1-0.2 ms on the 2-core VM, an (n, 8) block's products at the cat 0.02-0.07 ms; cat, k = 100: 0.457 ->
+# 0.377 s with this threshold against splitting everything, 2026-12-25)
+
+
+def _row_blocks(n: int, fn, work: int | None = None) -> list:
     """``[fn(lo, hi) for each row block of _ROWS rows]``, the blocks dealt in turn to the solve's host threads."""
-    host = _split()
+    host = _split(work)
     t = 1 if host is None else host.t
 
     def part(i):
@@ -245,7 +257,7 @@ def _tn(X: np.ndarray, Y: np.ndarray) -> np.ndarray:
     """``X^T Y`` for Fortran-ordered float64 blocks through BLAS directly: NumPy's ``X.T @ Y`` on a tall basis is
     25-35% slower and does not use a second BLAS thread for this shape (115k x 376 against 8 columns: 63 / 34 ms
     on 1 / 2 threads against 48 / 31 ms here)."""
-    host = _split()
+    host = _split(X.shape[0] * X.shape[1])
     if host is None:
         return dgemm(1.0, X, Y, trans_a=1)
     parts = _run(host.parts(X.shape[0]), lambda lo, hi: X[lo:hi].T @ Y[lo:hi])
@@ -257,7 +269,7 @@ def _sub_mul(W: np.ndarray, X: np.ndarray, h: np.ndarray) -> np.ndarray:
     """``W -= X h`` in place for a Fortran-ordered ``W`` (no temporary; 45 / 26 ms on 1 / 2 BLAS threads at
     115k x 376 against 8 columns, where NumPy's ``W -= X @ h`` takes 70 ms on either). With several host threads,
     row parts through a kept (n, b) buffer."""
-    host = _split()
+    host = _split(X.shape[0] * X.shape[1])
     if host is None:
         return dgemm(-1.0, X, np.asfortranarray(h), 1.0, W, overwrite_c=True)
     hf = np.asfortranarray(h)
@@ -317,7 +329,8 @@ class _Space:
         return U * self.sq[:, None] if self.diagonal else self.mmul(U)
 
 
-def _orthonormalize(W: np.ndarray, space: _Space, rng: np.random.Generator, against: np.ndarray | None = None):
+def _orthonormalize(W: np.ndarray, space: _Space, rng: np.random.Generator, against: np.ndarray | None = None,
+                    passes: int = 2):
     """``W = Q R`` with ``Q`` orthonormal in the space's inner product (Cholesky QR, twice). Numerically dependent
     directions (an invariant subspace was reached) are dropped from ``R`` and replaced in ``Q`` by random ones
     orthogonalised against ``against`` and the kept ones, so the block keeps its width (their rows of ``R`` are
@@ -325,28 +338,30 @@ def _orthonormalize(W: np.ndarray, space: _Space, rng: np.random.Generator, agai
     b = W.shape[1]
     R = np.eye(b)
     Q = W  # transformed in place (row blocks): no new (n, b) array
-    for _ in range(2):
+    for _ in range(passes):
         G = space.ip(Q, Q)
-        G = 0.5 * (G + G.T)
-        try:
-            L = np.linalg.cholesky(G)
-        except np.linalg.LinAlgError:
-            L = None
-        if L is None or np.min(np.abs(np.diag(L))) < 1e-7 * np.sqrt(np.max(np.diag(G))):
+        L = _cholesky(0.5 * (G + G.T))
+        if L is None:
             Qr, Rr = _orthonormalize_robust(Q, space, rng, against)  # Q = W R^{-1}, so W = Qr (Rr R)
             return Qr, Rr @ R
-        _right_mul(Q, np.linalg.inv(L).T)  # a b x b triangle: its inverse is cheaper to apply than a solve
+        _right_solve(Q, L)
         R = L.T @ R
     return np.asfortranarray(Q), R
 
 
-def _right_mul(Q: np.ndarray, X: np.ndarray) -> None:
-    """``Q = Q X`` in place for a small square ``X``, one row block at a time (on the host threads)."""
+def _right_solve(Q: np.ndarray, L: np.ndarray) -> None:
+    """``Q = Q L^{-T}`` in place for a small lower triangle ``L``: one BLAS triangular solve on a Fortran-ordered
+    ``Q`` below ``_PAR_MIN_WORK`` entries, else row blocks on the host threads (a b x b triangle's inverse is
+    cheaper to apply than a solve there)."""
+    if _split(Q.shape[0] * Q.shape[1]) is None and Q.flags.f_contiguous:
+        dtrsm(1.0, L, Q, side=1, lower=1, trans_a=1, overwrite_b=1)
+        return
+    X = np.linalg.inv(L).T
 
     def block(lo, hi):
         Q[lo:hi] = Q[lo:hi] @ X
 
-    _row_blocks(Q.shape[0], block)
+    _row_blocks(Q.shape[0], block, Q.shape[0] * Q.shape[1])
 
 
 def _orthonormalize_robust(W, space, rng, against):
@@ -449,64 +464,40 @@ def block_shift_invert(
     cycle_start = 0  # the first applied column of this cycle: its block couples to every kept Ritz vector
     # the probes' row sample (a diagonal mass; sorted, so the gather reads the basis in order)
     rows = np.sort(rng.choice(n, size=min(n, 4096), replace=False)) if space.diagonal and n > 8192 else None
+    eta = min(0.1 * tol, _ETA_MAX)
+    wide = False
     while True:
-        probe = _Probe(kept, nconv, b, tol)
-        ritz = None
+        probe = _Probe(kept, nconv, b, tol, wide)
         # expand: apply OP to the newest block, orthogonalise against the basis, append
         while m_app < mmax:
             lo, hi = m_app, m_tot
             W = space.op(V[:, lo:hi], out=V[:, m_tot:m_tot + b])  # the basis's next free columns
             applied += hi - lo
-            Vb = V[:, :m_tot]
-            # first pass: the blocks the Krylov relation couples the new one to in exact arithmetic (the previous
-            # block and this one; for the first block of a cycle, the whole basis: the kept Ritz vectors' arrow).
-            # It removes the large components (cat, k = 100: ||W|| drops 3-4x), so the second pass, classical
-            # Gram-Schmidt against the whole basis, cancels little; a third pass runs when it did cancel more than
-            # the DGKS ratio (ARPACK's criterion). One full read of the basis for each of the two products of the
-            # second pass instead of four for two full passes (block products of width 8 are bound by memory
-            # bandwidth: 16 columns cost 1.2x 8). One pass alone leaves the block about the cancellation ratio
-            # (2.5-4 on meshes) times the basis's own loss of orthogonality from orthogonal, so the loss compounds
-            loc = 0 if lo == cycle_start else lo - b
-            Vl = V[:, loc:hi]
-            H = np.zeros((m_tot, b))
-            H[loc:hi] = space.ip(Vl, W)
-            W = _sub_mul(W, Vl, H[loc:hi])
-            n0 = np.max(space.norms(W))
-            h = space.ip(Vb, W)
-            W = _sub_mul(W, Vb, h)
-            H += h
-            Q, R = _orthonormalize(W, space, rng, Vb)
-            if n0 > _REORTH * np.linalg.svd(R, compute_uv=False)[-1]:
-                h = space.ip(Vb, Q)
-                Q = _sub_mul(Q, Vb, h)
-                Q, R2 = _orthonormalize(Q, space, rng, Vb)
-                H += h @ R
-                R = R2 @ R
+            loc = 0 if lo == cycle_start else lo - b  # the blocks the Krylov relation couples the new one to
+            Q, H, R = _extend(V, W, space, rng, loc, hi, m_tot, eta)
             T[:m_tot, lo:hi] = H
             T[m_tot:m_tot + b, lo:hi] = R
             V[:, m_tot:m_tot + b] = Q
             m_app, m_tot = hi, m_tot + b
             if m_app < mmax and probe.due(m_app):
                 # a convergence test inside the cycle (the basis stops growing once the wanted pairs have
-                # converged): first a probe of the last wanted Ritz pairs (which converge last), then, when they
-                # have, the test of all of them
-                if probe.update(m_app, _ritz(T, V, space, m_app, m_tot, probe.which(), sigma, res_shift,
-                                             rows)[3]):
-                    ritz = _ritz(T, V, space, m_app, m_tot, kept, sigma, res_shift)
-                    if np.all(ritz[3][:nconv] <= tol):
-                        break
-                    probe.widen(m_app, ritz[3][:nconv])  # other pairs lag: probe them all from now on
-                    ritz = None
+                # converged): a probe of the last wanted Ritz pairs (which converge last); when they have, the
+                # cycle ends and the test of all of them comes with the rotation below
+                theta, S, lam, Blast, mr = _ritz(T, V, space, m_app, m_tot, probe.which(), sigma)
+                if probe.update(m_app, _residuals(lam, sigma, res_shift, mr, _ritz_norms(V, S, space, m_app,
+                                                                                             rows))):
+                    break
         restarts += 1
-        # Rayleigh-Ritz on the applied part
-        theta, S, lam, res_p, Blast = ritz or _ritz(T, V, space, m_app, m_tot, kept, sigma, res_shift)
-        ok = res_p <= tol
-        done = bool(np.all(ok[:nconv]))
-        # the Ritz vectors replace the first ``kept`` columns of the basis in place (row blocks), so no (n, kept)
-        # array is allocated: fresh memory is what a large solve pays most for after its products (115k vertices,
-        # k = 100: the first touch of the basis and of the final phase's temporaries cost 5-8 s of kernel time on
-        # the 2-core development VM, against 9 s of arithmetic)
-        _rotate(V, S, m_app, kept)
+        # Rayleigh-Ritz on the applied part; the Ritz vectors replace the first ``kept`` columns of the basis in
+        # place (row blocks), so no (n, kept) array is allocated (fresh memory is what a large solve pays most for
+        # after its products: 115k vertices, k = 100: the first touch of the basis and of the final phase's
+        # temporaries cost 5-8 s of kernel time on the 2-core development VM, against 9 s of arithmetic), and
+        # ``||M y||`` of the residual test comes from the same pass
+        theta, S, lam, Blast, mr = _ritz(T, V, space, m_app, m_tot, kept, sigma)
+        res_p = _residuals(lam, sigma, res_shift, mr, _rotate(V, S, m_app, kept, space))
+        done = bool(np.all(res_p[:nconv] <= tol))
+        # a cycle that a probe ended early but whose other pairs lag: the next cycles probe all of them
+        wide = wide or (m_app < mmax and not done)
         if done or restarts >= max_restarts:
             lam_p, Y = _finish(C, space, V, nconv, kept, m_tot)
             applied += nconv
@@ -522,6 +513,114 @@ def block_shift_invert(
         cycle_start = kept
 
 
+def _extend(V: np.ndarray, W: np.ndarray, space: _Space, rng: np.random.Generator, loc: int, hi: int, m_tot: int,
+            eta: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Orthogonalise the new block ``W = OP V[:, lo:hi]`` (it lies in ``V[:, m_tot:m_tot + b]``) against the basis
+    ``V[:, :m_tot]`` and orthonormalise it: ``W = V H + Q R``. Returns ``(Q, H, R)``, with ``Q`` (n, b) in ``W``'s
+    memory (Fortran-ordered), ``H`` (m_tot, b), ``R`` (b, b). ``eta``: the loss of orthogonality a block may keep
+    (``tol / 10``, at most ``_ETA_MAX``; at ``tol / 10`` the final residuals are those of full reorthogonalisation,
+    at ``tol`` they rose 2-4x on the cat and the lion).
+
+    1. A first pass against the blocks ``V[:, loc:hi]`` that the Krylov relation couples the new one to in exact
+       arithmetic (the previous block and this one; for the first block of a cycle the whole basis, the kept Ritz
+       vectors' arrow) removes the large components (cat, k = 100: ``||W||`` drops 3-4x).
+    2. One read of the whole basis then gives both the far coefficients ``h = V^T W`` and the block's own Gram
+       matrix (``W`` lies in the basis's next columns). Its Cholesky factor ``L`` gives the coefficients of the
+       normalised block ``W L^{-T}``, ``L^{-1} h^T``. The column ranges where they are above ``eta`` are
+       subtracted (:func:`_far_ranges`), the rest stays in the block and out of ``H``: the relation
+       ``OP V = V_all T`` stays exact and the basis orthogonal to ``eta``. After a subtraction the block is
+       normalised anew and the remaining coefficients measured against its new ``R`` (no read), until none is
+       above ``eta``. With no range at all, the Gram matrix already read is the first Cholesky QR pass.
+    3. A subtraction leaves round-off of about ``eps kappa`` (``kappa``: the largest column norm before it over the
+       smallest singular value of ``R`` after). Only when ``64 eps kappa sqrt(m)`` exceeds ``eta`` does one more
+       read measure it (then DGKS's second pass); the first block of a cycle keeps classical Gram-Schmidt with
+       the DGKS test (ARPACK's criterion).
+
+    Which columns are above ``eta`` (cat, k = 100): the first two or three blocks (1e-4 after a block that kept its
+    coefficients: ``OP`` amplifies the loss along the converged directions of the largest ``theta``, the constant
+    vector first) and the six to ten blocks before the first pass's; the rest are 1e-13-1e-16. 13.4k basis
+    columns read in all, against 21.7k for classical Gram-Schmidt with the DGKS test after the first pass.
+    """
+    b = W.shape[1]
+    Vl = V[:, loc:hi]
+    Vb = V[:, :m_tot]
+    H = np.zeros((m_tot, b))
+    H[loc:hi] = space.ip(Vl, W)
+    W = _sub_mul(W, Vl, H[loc:hi])
+    L = None
+    if loc > 0:  # one read: the far coefficients and the block's Gram matrix
+        g = space.ip(V[:, :m_tot + b], W)
+        h, G = g[:m_tot], 0.5 * (g[m_tot:] + g[m_tot:].T)
+        L = _cholesky(G)
+    if L is not None:
+        # the basis columns where the normalised block's coefficients are above eta: the first blocks (the
+        # converged directions of the largest theta) and the last few beyond the first pass's (the loss that a
+        # kept block brought in, amplified by OP)
+        ranges = _far_ranges(h, L.T, eta, b)
+        if not ranges:
+            _right_solve(W, L)  # W L^{-T}: the first Cholesky QR pass, from the Gram matrix already read
+            Q, R2 = _orthonormalize(W, space, rng, Vb, passes=1)
+            return Q, H, R2 @ L.T
+        n0 = np.sqrt(np.max(np.diag(G)))
+        Q, R = W, np.eye(b)
+        while ranges:  # subtract them; the new normalisation may lift more columns above eta
+            hc = scipy.linalg.solve_triangular(R, h.T, trans=1, lower=False).T  # h R^{-1}: Q's coefficients
+            for c0, c1 in ranges:
+                Q = _sub_mul(Q, V[:, c0:c1], hc[c0:c1])
+                H[c0:c1] += h[c0:c1]
+                h[c0:c1] = 0.0
+            Q, R2 = _orthonormalize(Q, space, rng, Vb)
+            R = R2 @ R
+            ranges = _far_ranges(h, R, eta, b)
+        kappa = n0 / np.linalg.svd(R, compute_uv=False)[-1]
+        if 64 * np.finfo(float).eps * kappa * np.sqrt(m_tot) <= eta:  # round-off left by the subtraction
+            return Q, H, R
+    else:
+        h = space.ip(Vb, W)
+        n0 = np.max(space.norms(W))
+        W = _sub_mul(W, Vb, h)
+        H += h
+        Q, R = _orthonormalize(W, space, rng, Vb)
+        kappa = n0 / np.linalg.svd(R, compute_uv=False)[-1]
+    if kappa > _REORTH:
+        h = space.ip(Vb, Q)
+        if np.max(np.abs(h)) > eta:
+            Q = _sub_mul(Q, Vb, h)
+            Q, R2 = _orthonormalize(Q, space, rng, Vb)
+            H += h @ R
+            R = R2 @ R
+    return Q, H, R
+
+
+def _far_ranges(h: np.ndarray, R: np.ndarray, eta: float, b: int) -> list[tuple[int, int]]:
+    """The column ranges of the basis, whole blocks of ``b``, that hold every coefficient above ``eta`` of the
+    block ``W R^{-1}`` (``h = V^T W``, (m, b)); ranges less than two blocks apart are merged. Empty when there is
+    none."""
+    a = np.abs(scipy.linalg.solve_triangular(R, h.T, trans=1, lower=False)).max(axis=0)
+    big = np.flatnonzero(a > eta) // b
+    if big.size == 0:
+        return []
+    ranges = []
+    start = prev = int(big[0])
+    for blk in big[1:]:
+        if blk > prev + 2:
+            ranges.append((start * b, min((prev + 1) * b, h.shape[0])))
+            start = int(blk)
+        prev = int(blk)
+    ranges.append((start * b, min((prev + 1) * b, h.shape[0])))
+    return ranges
+
+
+def _cholesky(G: np.ndarray) -> np.ndarray | None:
+    """The lower Cholesky factor of the Gram matrix ``G``, or None when ``G`` is numerically singular (a pivot
+    below 1e-7 of the largest column norm: the block has (nearly) dependent columns)."""
+    try:
+        L = np.linalg.cholesky(G)
+    except np.linalg.LinAlgError:
+        return None
+    return L if np.min(np.abs(np.diag(L))) >= 1e-7 * np.sqrt(np.max(np.diag(G))) else None
+
+
 class _Probe:
     """When to test convergence inside a cycle. A Rayleigh-Ritz test costs an eigendecomposition of the projected
     matrix (0.03 / 0.07 s at 400 / 600 columns against about 0.01 s for one block's products on the cat), so it
@@ -529,30 +628,25 @@ class _Probe:
     on, the residual of the last ``b`` wanted pairs falls geometrically with the basis size (cat: a decade per 14
     / 16 columns at k = 100 / 200, faster towards the end). The second probe comes two blocks after the first;
     from then on the next one after 0.8 times the columns that the rate measured between the last two needs to
-    reach ``tol`` (at most ``nconv / 2``)."""
+    reach ``tol`` (at most ``nconv / 2``). ``wide``: probe all wanted pairs (after a cycle that a probe ended
+    while other pairs lagged)."""
 
-    def __init__(self, kept: int, nconv: int, b: int, tol: float):
+    def __init__(self, kept: int, nconv: int, b: int, tol: float, wide: bool = False):
         self.b, self.tol, self.nconv = b, tol, nconv
         self.next = kept + int(1.5 * nconv)
         self.hist: list[tuple[int, float]] = []
-        self.wide = False
+        self.wide = wide
 
     def due(self, m: int) -> bool:
         return m >= self.next
 
     def which(self) -> tuple[int, int]:
         """Index range (in the ordering of the largest ``theta`` first) of the probed pairs: the last ``b`` wanted
-        ones, or all of them after a full test found others unconverged."""
+        ones, or all of them (``wide``)."""
         return (0 if self.wide else max(0, self.nconv - self.b), self.nconv)
 
-    def widen(self, m: int, res: np.ndarray) -> None:
-        """A full test at ``m`` columns failed with residuals ``res``: probe all wanted pairs, next when ``res``
-        predicts (a probe's row-sampled norms make it cheap whatever the number of pairs)."""
-        self.wide = True
-        self.update(m, res)
-
     def update(self, m: int, res: np.ndarray) -> bool:
-        """Record the probe at ``m`` columns; True when the probed pairs have converged (then test them all)."""
+        """Record the probe at ``m`` columns; True when the probed pairs have converged (the cycle ends)."""
         r = float(np.max(res))
         self.hist.append((m, r))
         if r <= self.tol:
@@ -568,17 +662,15 @@ class _Probe:
         return False
 
 
-def _ritz(T, V, space: _Space, m_app: int, m_tot: int, which, sigma: float, res_shift: float,
-          rows: np.ndarray | None = None):
-    """Rayleigh-Ritz on the ``m_app`` applied columns: the Ritz pairs of the largest ``theta``, largest first, and
-    their residual estimates after one more inverse step. ``which``: the number of pairs kept, or an index range
-    ``(i0, i1)`` of them (in that order). Returns ``(theta, S, lam, res, Blast)``; the Ritz vectors are ``V S``
-    (:func:`_rotate` forms them in place). ``||M y||`` comes from the product ``V S`` in row blocks (no (n, p)
-    array), or, for a probe (``rows``: a row sample), from those rows only (a read of the basis costs 0.05 s per
-    probe at 115k vertices; the estimate only decides when the full test runs).
+def _ritz(T, V, space: _Space, m_app: int, m_tot: int, which, sigma: float):
+    """Rayleigh-Ritz on the ``m_app`` applied columns: the Ritz pairs of the largest ``theta``, largest first.
+    ``which``: the number of pairs kept, or an index range ``(i0, i1)`` of them (in that order). Returns
+    ``(theta, S, lam, Blast, mr)``; the Ritz vectors are ``V S`` (:func:`_rotate` forms them in place), and
+    ``mr`` are the norms ``||M r||`` of their Krylov residuals (below).
 
     After purification (``y' = OP y / theta``) the residual is ``C y' - lambda M y' = (lambda - sigma)^2 M r``
-    with ``r = OP y - theta y = Vlast Blast s``: its relative size, from the Gram matrix of ``M Vlast``."""
+    with ``r = OP y - theta y = Vlast Blast s``: its size comes from the Gram matrix of ``M Vlast``, with no
+    product against the basis (:func:`_residuals`)."""
     i0, i1 = (0, which) if np.isscalar(which) else which
     Tm = T[:m_app, :m_app]
     if i1 - i0 > 16:  # many pairs: the full divide-and-conquer eigh is faster (cat, 624 columns: 45 against 73 ms)
@@ -592,34 +684,47 @@ def _ritz(T, V, space: _Space, m_app: int, m_tot: int, which, sigma: float, res_
     MVl = space.mass_real(V[:, m_app:m_tot])
     G2 = MVl.T @ MVl
     mr = np.sqrt(np.maximum(np.einsum("ji,jk,ki->i", Blast, G2, Blast), 0.0))
-    if rows is not None:  # eigenvectors of mesh Laplacians are spread out: a row sample estimates the norm
-        my = np.sqrt(V.shape[0] / rows.size) * np.linalg.norm((V[rows, :m_app] @ S) * space.sq[rows, None], axis=0)
-    elif space.diagonal:
-        def block(lo, hi):
-            Yc = V[lo:hi, :m_app] @ S
-            Yc *= space.sq[lo:hi, None]
-            return np.einsum("ij,ij->j", Yc, Yc)
+    return theta, S, lam, Blast, mr
 
-        my = np.sqrt(functools.reduce(np.add, _row_blocks(V.shape[0], block)))
-    else:
-        my = np.linalg.norm(space.mass_real(V[:, :m_app] @ S), axis=0)
-    res_p = (lam - sigma) ** 2 * mr / ((np.abs(lam) + res_shift) * my)
-    return theta, S, lam, res_p, Blast
+
+def _residuals(lam: np.ndarray, sigma: float, res_shift: float, mr: np.ndarray, my: np.ndarray) -> np.ndarray:
+    """The relative residuals after the inverse step, ``(lambda - sigma)^2 ||M r|| / ((|lambda| + shift)
+    ||M y||)`` (:func:`_ritz`)."""
+    return (lam - sigma) ** 2 * mr / ((np.abs(lam) + res_shift) * my)
+
+
+def _ritz_norms(V: np.ndarray, S: np.ndarray, space: _Space, m_app: int, rows: np.ndarray | None) -> np.ndarray:
+    """``||M y||`` of a probe's few Ritz vectors ``y = V S``: from the row sample ``rows`` when given (a read of
+    the basis costs 0.05 s per probe at 115k vertices; the estimate only decides when a cycle ends), else from the
+    product (``S`` has few columns)."""
+    if rows is not None:  # eigenvectors of mesh Laplacians are spread out: a row sample estimates the norm
+        return np.sqrt(V.shape[0] / rows.size) * np.linalg.norm((V[rows, :m_app] @ S) * space.sq[rows, None], axis=0)
+    return np.linalg.norm(space.mass_real(V[:, :m_app] @ S), axis=0)
 
 
 _ROWS = 2048  # row block of the in-place products: (2048 x 400) float64 is 6.5 MB, within the L2 + L3 budget
 
 
 @_wide
-def _rotate(V: np.ndarray, S: np.ndarray, m: int, p: int) -> None:
+def _rotate(V: np.ndarray, S: np.ndarray, m: int, p: int, space: _Space) -> np.ndarray:
     """``V[:, :p] = V[:, :m] @ S[:, :p]`` in place, one row block at a time (each block's rows are read before
-    they are written)."""
+    they are written). Returns ``||M y||`` (p,) of the new columns' real vectors (a diagonal mass: from the same
+    row blocks)."""
     Sp = np.asfortranarray(S[:, :p])
+    sq = space.sq
 
     def block(lo, hi):
-        V[lo:hi, :p] = V[lo:hi, :m] @ Sp
+        Y = V[lo:hi, :m] @ Sp
+        V[lo:hi, :p] = Y
+        if sq is None:
+            return None
+        Y *= sq[lo:hi, None]
+        return np.einsum("ij,ij->j", Y, Y)
 
-    _row_blocks(V.shape[0], block)
+    parts = _row_blocks(V.shape[0], block, V.shape[0] * m)
+    if sq is None:
+        return np.linalg.norm(space.mmul(V[:, :p]), axis=0)
+    return np.sqrt(functools.reduce(np.add, parts))
 
 
 def _as_rows(V: np.ndarray, c0: int, c: int) -> np.ndarray:

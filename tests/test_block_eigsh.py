@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
+import scipy.sparse
 
 import jaxspectral as js
 from jaxspectral._block_eigsh import block_params, block_shift_invert
@@ -179,8 +180,10 @@ def test_last_step_layouts_agree(torus, monkeypatch):
     V = np.asfortranarray(rng.standard_normal((5000, 40)))
     S = rng.standard_normal((30, 12))
     want = V[:, :30] @ S
-    B._rotate(V, S, 30, 12)
+    d = rng.uniform(0.5, 2.0, 5000)  # coordinates u = d^(1/2) v of a lumped mass: ||M v|| = ||d^(1/2) u||
+    my = B._rotate(V, S, 30, 12, B._Space(scipy.sparse.diags(d).tocsr(), None))
     np.testing.assert_allclose(V[:, :12], want, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(my, np.linalg.norm(want * np.sqrt(d)[:, None], axis=0), rtol=1e-12)
     R = B._as_rows(V, 12, 3)
     R[:] = 1.5
     assert R.flags.c_contiguous and np.all(V[:, 12:15] == 1.5)
@@ -255,6 +258,7 @@ def test_host_threads_give_the_same_pairs(torus, mass, monkeypatch):
     C, M = js.laplacian(torus, mass=mass)
     Cs, Ms = C.to_scipy().tocsr(), M.to_scipy().tocsr()
     monkeypatch.setattr(B, "_PAR_MIN_ROWS", 0)  # the torus is far below the size where they start
+    monkeypatch.setattr(B, "_PAR_MIN_WORK", 0)
     seen = []
     real_run = B._run
 
@@ -304,3 +308,55 @@ def test_host_cg_row_parts_same_solution(torus, mass):
             assert it2 == it1 and ok2.all() and ok1.all()
             np.testing.assert_allclose(got, ref, rtol=0, atol=1e-11 * np.abs(ref).max())
             assert not got[:, 5].any()
+
+
+def test_far_ranges_cover_the_coefficients_above_eta():
+    """The column ranges (whole blocks) that hold every coefficient of ``W R^{-1}`` above ``eta``, merged when less
+    than two blocks apart; none when all are below."""
+    from jaxspectral._block_eigsh import _far_ranges
+
+    b, m = 4, 40
+    h = np.full((m, b), 1e-14)
+    R = np.diag([1.0, 2.0, 0.5, 1.0])  # W R^{-1} scales the columns by 1, 1/2, 2, 1
+    assert _far_ranges(h, R, 1e-12, b) == []
+    h[1, 2] = 1e-12  # 2e-12 after the scaling: block 0
+    h[9, 1] = 3e-12  # 1.5e-12: block 2, merged with block 0 (one block between)
+    h[30, 0] = 1e-11  # block 7
+    assert _far_ranges(h, R, 1e-12, b) == [(0, 12), (28, 32)]
+    h[13, 1] = 1.9e-12  # 0.95e-12 after the scaling: below eta
+    assert _far_ranges(h, R, 1e-12, b) == [(0, 12), (28, 32)]
+
+
+@pytest.mark.parametrize("mass", ["lumped", "fem"])
+def test_measured_orthogonalisation_reads_less_same_pairs(mass, monkeypatch):
+    """Blocks whose far coefficients are below eta keep them (one read of the basis instead of two), others subtract
+    only the column ranges above it: the same pairs as subtracting against the whole basis every time, with
+    fewer columns read, and the returned vectors M-orthonormal."""
+    import jaxspectral._block_eigsh as B
+
+    mesh = js.shapes.icosphere(4)  # 2562 vertices: a basis of 300+ columns
+    C, M = js.laplacian(mesh, mass=mass)
+    Cs, Ms = C.to_scipy().tocsr(), M.to_scipy().tocsr()
+    shift = float(js.default_shift(M, C))
+    reads = []
+    real_sub = B._sub_mul
+
+    def spy_sub(W, X, h):
+        if X.shape[1] > 2 * W.shape[1]:  # not the first pass against the last two blocks
+            reads[-1] += X.shape[1]
+        return real_sub(W, X, h)
+
+    monkeypatch.setattr(B, "_sub_mul", spy_sub)
+    out = {}
+    for eta_max in (1e-300, B._ETA_MAX):  # subtract everything, then the default
+        monkeypatch.setattr(B, "_ETA_MAX", eta_max)
+        reads.append(0)
+        out[eta_max] = B.block_shift_invert(Cs, Ms, 81, -0.01, res_shift=shift, tol=1e-10)
+    full, measured = out[1e-300], out[B._ETA_MAX]
+    assert full.converged and measured.converged
+    assert reads[1] < 0.6 * reads[0], reads
+    np.testing.assert_allclose(measured.evals[:81], full.evals[:81], rtol=1e-11, atol=1e-12)
+    U, w = measured.evecs[:, :81], measured.evals[:81]
+    assert np.abs(U.T @ (Ms @ U) - np.eye(81)).max() < 1e-12
+    res = np.linalg.norm(Cs @ U - (Ms @ U) * w, axis=0) / ((np.abs(w) + shift) * np.linalg.norm(Ms @ U, axis=0))
+    assert res.max() < 1e-9
