@@ -780,8 +780,12 @@ def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) 
             CX = C_rows[i] @ Xg
             MX = space.d[lo:hi, None] * Xg[lo:hi] if space.diagonal else M_rows[i] @ Xg  # M times real vectors
             for (r0, v), Xr in zip(groups, X, strict=True):
+                if r0 > c0:  # symmetric: the upper blocks, mirrored below
+                    break
                 Ai[r0:r0 + v, c0:c0 + w] = Xr[lo:hi].T @ CX
                 Bi[r0:r0 + v, c0:c0 + w] = Xr[lo:hi].T @ MX
+                Ai[c0:c0 + w, r0:r0 + v] = Ai[r0:r0 + v, c0:c0 + w].T
+                Bi[c0:c0 + w, r0:r0 + v] = Bi[r0:r0 + v, c0:c0 + w].T
         return Ai, Bi
 
     for Ai, Bi in _run([(i,) for i in range(len(parts))], gram):

@@ -22,6 +22,7 @@ from jaxtyping import Array, Bool, Float, Int
 from ._block_eigsh import block_params, block_shift_invert
 from ._eigvjp import GradientWarning, attach_vjp, cut_cluster, projected_cg_host
 from ._factor import factorize_spd
+from ._host_cg import _matmul_into
 from ._lobpcg import as_pytree_callable, block_size, lobpcg
 from ._sparse import SparsityPattern, SymmetricSparse
 
@@ -135,17 +136,48 @@ def _signs(evecs: Array, xp: ModuleType = jnp) -> Array:
     return xp.where(s == 0, 1.0, s)
 
 
+def _host_signs(Y: np.ndarray, rows: int = 4096) -> np.ndarray:
+    """:func:`_signs` of a float64 NumPy block ``Y`` (n, p), in row blocks: no (n, p) temporaries (at 115k
+    vertices, k = 100, the whole-array version took 0.22-0.27 s, mostly faulting in fresh pages for them)."""
+    n, p = Y.shape
+    amax = np.zeros(p)
+    for lo in range(0, n, rows):
+        np.maximum(amax, np.max(np.abs(Y[lo:lo + rows]), axis=0), out=amax)
+    thr = (1.0 - 1e-3) * amax
+    idx = np.full(p, -1)
+    for lo in range(0, n, rows):
+        open_ = idx < 0
+        if not open_.any():
+            break
+        hit = np.abs(Y[lo:lo + rows][:, open_]) >= thr[open_]
+        found = hit.any(axis=0)
+        cols = np.flatnonzero(open_)[found]
+        idx[cols] = lo + np.argmax(hit[:, found], axis=0)
+    s = np.sign(Y[idx, np.arange(p)])
+    return np.where(s == 0, 1.0, s)
+
+
 def _host_residuals(C: scipy.sparse.csr_matrix, M: scipy.sparse.csr_matrix, evals: np.ndarray, Y: np.ndarray,
                     shift: float, group: int = 32) -> np.ndarray:
-    """:func:`relative_residuals` on the host (float64), ``group`` columns at a time (no (n, k) temporaries)."""
-    out = np.empty(Y.shape[1])
-    for c0 in range(0, Y.shape[1], group):
-        Yc = np.ascontiguousarray(Y[:, c0:c0 + group], dtype=np.float64)
-        lam = np.asarray(evals[c0:c0 + group], np.float64)
-        MY = M @ Yc
-        R = C @ Yc
-        R -= MY * lam[None, :]
-        out[c0:c0 + group] = np.linalg.norm(R, axis=0) / ((np.abs(lam) + shift) * np.linalg.norm(MY, axis=0))
+    """:func:`relative_residuals` on the host (float64), ``group`` columns at a time through kept (n, group)
+    buffers (no (n, k) temporaries; fresh memory is expensive on the development VM). A diagonal ``M`` is applied
+    as a vector."""
+    n, k = Y.shape
+    out = np.empty(k)
+    d = M.diagonal()
+    diagonal = M.nnz == np.count_nonzero(d) == n
+    Mop = _Diagonal(d) if diagonal else M.tocsr()
+    Cop = C.tocsr()
+    bufs = [np.empty(n * min(group, k)) for _ in range(3)]
+    for c0 in range(0, k, group):
+        w = min(group, k - c0)
+        Yc, MY, R = (b[:n * w].reshape(n, w) for b in bufs)  # C-ordered views, the last group narrower
+        Yc[...] = Y[:, c0:c0 + w]
+        lam = np.asarray(evals[c0:c0 + w], np.float64)
+        _matmul_into(Mop, Yc, MY)
+        _matmul_into(Cop, Yc, R)
+        R -= np.multiply(MY, lam[None, :], out=Yc)
+        out[c0:c0 + w] = np.linalg.norm(R, axis=0) / ((np.abs(lam) + shift) * np.linalg.norm(MY, axis=0))
     return out
 
 
@@ -269,7 +301,7 @@ def _host_block(cp, mp, k, kept, sigma, tol, guard, cd, co, md, mo, neg_sigma, r
     # the sign convention and the residuals of the returned vectors here, not in the program: on the 115k-vertex
     # cat (k = 100) the program's (n, k) buffers for them cost 2.7 s of first-touch page faults per call on the
     # 2-core development VM, the host's column groups no new (n, k) array
-    block[:, :k] *= _signs(block[:, :k], np)[None, :]
+    block[:, :k] *= _host_signs(block[:, :k])[None, :]
     evals = r.evals[:k].astype(dtype)
     res = _host_residuals(Cs, Ms, evals, block[:, :k], float(res_shift)).astype(dtype)
     nxt = np.asarray(r.evals[k] if nconv > k else np.nan, dtype)

@@ -479,3 +479,28 @@ def test_spectrum_leaves_unreferenced_vertices_out():
     assert float(jnp.abs(U[-1]).max()) == 0.0
     g = jax.grad(lambda x: jnp.sum(js.spectrum(mesh.replace(vertices=x), 6, method="dense")[0]))(mesh.vertices)
     assert np.isfinite(np.asarray(g)).all() and float(jnp.abs(g[-1]).max()) == 0.0
+
+
+def test_host_signs_and_residuals_match_the_whole_array_versions():
+    """The host's row-block sign convention and column-group residuals (kept buffers, a diagonal mass as a vector,
+    a narrower last group) equal the whole-array formulas, ties within 0.1% included."""
+    import scipy.sparse
+
+    from jaxspectral._eigsh import _host_residuals, _host_signs, _signs
+
+    rng = np.random.default_rng(0)
+    for n, p in [(10000, 37), (5, 3), (9000, 1)]:
+        Y = rng.standard_normal((n, p))
+        Y[123 % n, 0], Y[777 % n, 0] = 10.0, -10.005  # within 0.1%: the lower index decides
+        if p > 2:
+            Y[:, 2] = 0.0
+            Y[4 % n, 2] = -1.0
+        np.testing.assert_array_equal(_host_signs(Y, rows=1000), _signs(Y, np))
+    n, k = 3000, 70
+    A = scipy.sparse.random(n, n, density=0.002, random_state=0)
+    C = (A + A.T + 5.0 * scipy.sparse.eye(n)).tocsr()
+    d = rng.uniform(1.0, 2.0, n)
+    for M in (scipy.sparse.diags(d).tocsr(), (scipy.sparse.diags(d) + 0.01 * (A + A.T)).tocsr()):
+        Y, lam = rng.standard_normal((n, k)), rng.uniform(0.0, 3.0, k)
+        ref = np.linalg.norm(C @ Y - (M @ Y) * lam, axis=0) / ((np.abs(lam) + 0.5) * np.linalg.norm(M @ Y, axis=0))
+        np.testing.assert_allclose(_host_residuals(C, M, lam, Y, 0.5), ref, rtol=1e-13)
