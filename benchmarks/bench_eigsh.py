@@ -240,6 +240,14 @@ def mem_child(spec: dict) -> dict:
     calls = make_calls(C, M, spec["k"], x0, dtype, spec["method"].startswith("ours_lobpcg_amg"),
                        throw=not spec.get("no_throw", False))
     fn = calls[spec["method"]]
+    if spec["method"] in ("ours_auto", "ours_si", "ours_block", "ours_arpack"):
+        # the pairs only, as the peers return them: no EigshInfo (the block solver's info.block is an (n, b)
+        # array of its own beside the eigenvectors)
+        method = {"ours_auto": "auto", "ours_si": "shift_invert"}.get(spec["method"], spec["method"][5:])
+        Cm, Mm = (C, M) if dtype == jnp.float64 else _cast(C, M, dtype)
+
+        def fn(method=method):
+            jax.block_until_ready(js.eigsh(Cm, Mm, spec["k"], method=method))
     if spec["method"] == "scipy_lobpcg":
         fn = lambda f=fn: f(spec["lam1"])
     if spec.get("warm"):

@@ -81,6 +81,9 @@ class BlockResult(NamedTuple):
     restarts : int, number of Rayleigh-Ritz cycles.
     applied : int, number of columns the inverse was applied to (solves).
     converged : bool, whether the first ``nconv`` pairs met ``tol``.
+    rest : (n, p - split) the vectors after the first ``split`` when :func:`block_shift_invert` was given
+        ``split`` (then ``evecs`` holds the first ``split``), both C-ordered arrays of their own (in the basis's
+        memory, like ``evecs``); else None.
     """
 
     evals: np.ndarray
@@ -89,10 +92,11 @@ class BlockResult(NamedTuple):
     restarts: int
     applied: int
     converged: bool
+    rest: np.ndarray | None = None
 
 
 def block_params(nconv: int, n: int, guard: int | None = None, block: int | None = None,
-                 growth: float = 2.5) -> tuple[int, int, int]:
+                 growth: float = 1.0) -> tuple[int, int, int]:
     """``(kept, block, max_basis)``: Ritz vectors kept at a restart (``nconv + guard``), block width and the basis
     size at which the solver restarts, for ``nconv`` wanted pairs of an ``n``-row problem.
 
@@ -405,7 +409,8 @@ def block_shift_invert(
     factor: HostFactor | None = None,
     max_restarts: int = 200,
     seed: int = 0,
-    growth: float = 2.5,
+    growth: float = 1.0,
+    split: int | None = None,
 ) -> BlockResult:
     """The ``nconv`` smallest eigenpairs of ``C phi = lambda M phi`` (plus ``guard`` Ritz pairs), by thick-restart
     block Lanczos on the shift-inverted operator ``(C - sigma M)^{-1} M``.
@@ -434,6 +439,9 @@ def block_shift_invert(
         Seed of the random start (deterministic).
     growth : float
         Basis size at which a cycle restarts, ``kept + growth * nconv`` (:func:`block_params`).
+    split : int, optional
+        Return the vectors as two C-ordered arrays, the first ``split`` (``evecs``) and the rest (``rest``), so
+        that a caller needs no copy of either part (``eigsh``: the ``k`` eigenvectors and the guard vectors).
 
     Returns
     -------
@@ -444,10 +452,11 @@ def block_shift_invert(
     if factor is None:
         factor = factorize_spd(scipy.sparse.csr_matrix(C - sigma * M))
     if mmax + 2 * b > n:  # too small for a Krylov basis of that size: dense, all pairs
-        return _dense(C, M, kept, sigma, res_shift)
+        return _dense(C, M, kept, sigma, res_shift, split)
     space = _Space(M, factor)
     rng = np.random.default_rng(seed)
-    V = np.empty((n, mmax + 2 * b), order="F")  # the first cycle may end up to a block past mmax
+    # the first cycle may end up to a block past mmax; the last step's result takes the columns kept : 2 kept
+    V = np.empty((n, max(mmax + 2 * b, 2 * kept)), order="F")
     T = np.zeros((mmax + 2 * b, mmax + b))
     if x0 is not None and x0.shape[1] >= 1:
         # a warm start: a random mix of the previous vectors, so the Krylov space grows inside (nearly) the wanted
@@ -465,9 +474,8 @@ def block_shift_invert(
     # the probes' row sample (a diagonal mass; sorted, so the gather reads the basis in order)
     rows = np.sort(rng.choice(n, size=min(n, 4096), replace=False)) if space.diagonal and n > 8192 else None
     eta = min(0.1 * tol, _ETA_MAX)
-    wide = False
+    probe = _Probe(kept, nconv, b, tol)  # its schedule counts applied columns, across restarts
     while True:
-        probe = _Probe(kept, nconv, b, tol, wide)
         # expand: apply OP to the newest block, orthogonalise against the basis, append
         while m_app < mmax:
             lo, hi = m_app, m_tot
@@ -479,13 +487,13 @@ def block_shift_invert(
             T[m_tot:m_tot + b, lo:hi] = R
             V[:, m_tot:m_tot + b] = Q
             m_app, m_tot = hi, m_tot + b
-            if m_app < mmax and probe.due(m_app):
+            if m_app < mmax and probe.due(applied):
                 # a convergence test inside the cycle (the basis stops growing once the wanted pairs have
                 # converged): a probe of the last wanted Ritz pairs (which converge last); when they have, the
                 # cycle ends and the test of all of them comes with the rotation below
                 theta, S, lam, Blast, mr = _ritz(T, V, space, m_app, m_tot, probe.which(), sigma)
-                if probe.update(m_app, _residuals(lam, sigma, res_shift, mr, _ritz_norms(V, S, space, m_app,
-                                                                                             rows))):
+                if probe.update(applied, _residuals(lam, sigma, res_shift, mr, _ritz_norms(V, S, space, m_app,
+                                                                                               rows))):
                     break
         restarts += 1
         # Rayleigh-Ritz on the applied part; the Ritz vectors replace the first ``kept`` columns of the basis in
@@ -496,13 +504,16 @@ def block_shift_invert(
         theta, S, lam, Blast, mr = _ritz(T, V, space, m_app, m_tot, kept, sigma)
         res_p = _residuals(lam, sigma, res_shift, mr, _rotate(V, S, m_app, kept, space))
         done = bool(np.all(res_p[:nconv] <= tol))
-        # a cycle that a probe ended early but whose other pairs lag: the next cycles probe all of them
-        wide = wide or (m_app < mmax and not done)
+        if not done:  # the test also schedules the next probe; after a cycle that a probe ended early but whose
+            # other pairs lag, the probes cover all wanted pairs
+            probe.wide = probe.wide or m_app < mmax
+            i0, i1 = probe.which()
+            probe.update(applied, res_p[i0:i1])
         if done or restarts >= max_restarts:
-            lam_p, Y = _finish(C, space, V, nconv, kept, m_tot)
+            lam_p, Y = _finish(C, space, V, nconv, kept, split)
             applied += nconv
             lam = np.concatenate([lam_p, lam[nconv:]])
-            return BlockResult(lam, Y, res_p, restarts, applied, done)
+            return BlockResult(lam, Y[0], res_p, restarts, applied, done, Y[1] if split is not None else None)
         # thick restart: the kept Ritz vectors, then the last block (not yet applied)
         nb = m_tot - m_app
         V[:, kept:kept + nb] = V[:, m_app:m_tot]
@@ -624,18 +635,19 @@ def _cholesky(G: np.ndarray) -> np.ndarray | None:
 class _Probe:
     """When to test convergence inside a cycle. A Rayleigh-Ritz test costs an eigendecomposition of the projected
     matrix (0.03 / 0.07 s at 400 / 600 columns against about 0.01 s for one block's products on the cat), so it
-    runs at points predicted from the decay of the residual: from the first probe at ``kept + 1.5 nconv`` columns
-    on, the residual of the last ``b`` wanted pairs falls geometrically with the basis size (cat: a decade per 14
-    / 16 columns at k = 100 / 200, faster towards the end). The second probe comes two blocks after the first;
-    from then on the next one after 0.8 times the columns that the rate measured between the last two needs to
-    reach ``tol`` (at most ``nconv / 2``). ``wide``: probe all wanted pairs (after a cycle that a probe ended
-    while other pairs lagged)."""
+    runs at points predicted from the decay of the residual with the number of applied columns, across restarts
+    (the thick restart keeps the convergence): from the first probe at ``kept + 1.5 nconv`` applied columns on, the
+    residual of the last ``b`` wanted pairs falls geometrically (cat: a decade per 14 / 16 columns at k = 100 /
+    200, faster towards the end). The second probe comes two blocks after the first; from then on the next one
+    after 0.8 times the columns that the rate measured between the last two needs to reach ``tol`` (at most
+    ``nconv / 2``). The full test at the end of a cycle counts as a probe. ``wide``: probe all wanted pairs (set
+    after a cycle that a probe ended while other pairs lagged)."""
 
-    def __init__(self, kept: int, nconv: int, b: int, tol: float, wide: bool = False):
+    def __init__(self, kept: int, nconv: int, b: int, tol: float):
         self.b, self.tol, self.nconv = b, tol, nconv
         self.next = kept + int(1.5 * nconv)
         self.hist: list[tuple[int, float]] = []
-        self.wide = wide
+        self.wide = False
 
     def due(self, m: int) -> bool:
         return m >= self.next
@@ -646,7 +658,8 @@ class _Probe:
         return (0 if self.wide else max(0, self.nconv - self.b), self.nconv)
 
     def update(self, m: int, res: np.ndarray) -> bool:
-        """Record the probe at ``m`` columns; True when the probed pairs have converged (the cycle ends)."""
+        """Record the probe after ``m`` applied columns; True when the probed pairs have converged (the cycle
+        ends)."""
         r = float(np.max(res))
         self.hist.append((m, r))
         if r <= self.tol:
@@ -733,23 +746,24 @@ def _as_rows(V: np.ndarray, c0: int, c: int) -> np.ndarray:
     return V[:, c0:c0 + c].reshape(-1, order="F").reshape(V.shape[0], c)
 
 
-def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) -> tuple[np.ndarray, np.ndarray]:
+def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int,
+            split: int | None = None) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray | None]]:
     """The last step on the Ritz vectors in ``V[:, :kept]`` (coordinates): one explicit inverse step and a
     Rayleigh-Ritz of ``(C, M)`` on the ``nconv`` wanted ones (the purification of ARPACK's mode 3, with a fresh
     solve instead of the Krylov relation, whose round-off, the solves' own, would stay in the residual: 2.6e-9
     against 7e-11 on the cat at k = 100; the inverse step damps the high-frequency round-off that ``C``
-    amplifies in the residual). Returns the ascending values (nconv,) and the ``M``-orthonormal real vectors
-    (n, kept) as a C-ordered array: the purified ones, then the guard Ritz vectors. The array lies in the basis's
-    memory (its columns ``kept : 2 kept``) when the basis has that many columns, a new one otherwise.
+    amplifies in the residual). Returns the ascending values (nconv,) and the ``M``-orthonormal real vectors, the
+    purified ones then the guard Ritz vectors: one C-ordered (n, kept) array, or with ``split`` two, its first
+    ``split`` columns and the rest, and None. They lie in the basis's memory (its columns ``kept : 2 kept``).
 
     The solves run on column groups of at most ``_GROUP``; each group's right-hand side lives in the basis's
-    free columns ``kept : m_tot`` and its result in the wanted vectors' own columns once they are read, so the
+    free columns from ``kept`` on and its result in the wanted vectors' own columns once they are read, so the
     only new (n, *) array is the factor's workspace for one group (115k vertices, k = 100, peak memory of the host
     solve: 640 MiB with one 101-column solve and a new result, 917 MiB with (n, nconv) temporaries)."""
     n = V.shape[0]
     sq = space.sq
     groups = [(c0, min(_GROUP, nconv - c0)) for c0 in range(0, nconv, _GROUP)]
-    inplace = m_tot - kept >= _GROUP
+    inplace = V.shape[1] - kept >= _GROUP
     X = []  # the inverse-step vectors (real), one C-ordered (n, w) array per group
     for c0, w in groups:
         U = V[:, c0:c0 + w]
@@ -762,7 +776,7 @@ def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) 
                 rhs[:] = space.mmul(U)
             Xg = _as_rows(V, c0, w)  # the group's own columns, read by now
             space.factor.solve(rhs, out=Xg)  # y' = (C - sigma M)^{-1} M y
-        else:  # too few free columns (a warm start that converged at once): new arrays
+        else:  # too few free columns (a basis narrower than kept + _GROUP): new arrays
             Xg = space.factor.solve(np.ascontiguousarray(space.mass_real(U)))
         X.append(Xg)
     # Rayleigh-Ritz of (C, M) on X, block by block: no further (n, nconv) arrays; row parts on the host threads
@@ -792,27 +806,34 @@ def _finish(C, space: _Space, V: np.ndarray, nconv: int, kept: int, m_tot: int) 
         A += Ai
         Bm += Bi
     w_, S = scipy.linalg.eigh(0.5 * (A + A.T), 0.5 * (Bm + Bm.T))
-    # the result in the basis's columns kept : 2 kept (free once the solves are done) when there are that many
-    out = _as_rows(V, kept, kept) if m_tot >= 2 * kept else np.empty((n, kept))
+    # the result in the basis's columns kept : 2 kept (free once the solves are done)
+    if split is None:
+        outs = [(0, kept, _as_rows(V, kept, kept))]
+    else:
+        outs = [(0, split, _as_rows(V, kept, split)), (split, kept, _as_rows(V, kept + split, kept - split))]
+
     def combine(lo, hi):
-        acc = out[lo:hi, :nconv]
-        acc[:] = 0.0
+        acc = np.zeros((hi - lo, kept))
         for (c0, w), Xg in zip(groups, X, strict=True):
-            acc += Xg[lo:hi] @ S[c0:c0 + w]
+            acc[:, :nconv] += Xg[lo:hi] @ S[c0:c0 + w]
         guard = V[lo:hi, nconv:kept]
-        out[lo:hi, nconv:] = guard / sq[lo:hi, None] if space.diagonal else guard
+        acc[:, nconv:] = guard / sq[lo:hi, None] if space.diagonal else guard
+        for c0, c1, out in outs:
+            out[lo:hi] = acc[:, c0:c1]
 
     _row_blocks(n, combine)
-    return w_, out
+    return w_, (outs[0][2], outs[1][2] if split is not None else None)
 
 
 _GROUP = 32  # columns per solve of the last step
 
 
-def _dense(C, M, kept, sigma, res_shift) -> BlockResult:
+def _dense(C, M, kept, sigma, res_shift, split=None) -> BlockResult:
     w, U = scipy.linalg.eigh(C.toarray(), M.toarray() if scipy.sparse.issparse(M) else np.diag(M))
     kept = min(kept, C.shape[0])
     w, U = w[:kept], U[:, :kept]
     r = C @ U - (M @ U) * w[None, :]
     res = np.linalg.norm(r, axis=0) / ((np.abs(w) + res_shift) * np.linalg.norm(M @ U, axis=0))
-    return BlockResult(w, U, res, 0, 0, True)
+    if split is None:
+        return BlockResult(w, U, res, 0, 0, True)
+    return BlockResult(w, np.ascontiguousarray(U[:, :split]), res, 0, 0, True, np.ascontiguousarray(U[:, split:]))

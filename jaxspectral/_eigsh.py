@@ -22,7 +22,6 @@ from jaxtyping import Array, Bool, Float, Int
 from ._block_eigsh import block_params, block_shift_invert
 from ._eigvjp import GradientWarning, attach_vjp, cut_cluster, projected_cg_host
 from ._factor import factorize_spd
-from ._host_cg import _matmul_into
 from ._lobpcg import as_pytree_callable, block_size, lobpcg
 from ._sparse import SparsityPattern, SymmetricSparse
 
@@ -158,27 +157,25 @@ def _host_signs(Y: np.ndarray, rows: int = 4096) -> np.ndarray:
 
 
 def _host_residuals(C: scipy.sparse.csr_matrix, M: scipy.sparse.csr_matrix, evals: np.ndarray, Y: np.ndarray,
-                    shift: float, group: int = 32) -> np.ndarray:
-    """:func:`relative_residuals` on the host (float64), ``group`` columns at a time through kept (n, group)
-    buffers (no (n, k) temporaries; fresh memory is expensive on the development VM). A diagonal ``M`` is applied
-    as a vector."""
+                    shift: float, rows: int = 4096) -> np.ndarray:
+    """:func:`relative_residuals` on the host (float64), ``rows`` rows at a time: the row block of ``C Y`` reads
+    only the rows of ``Y`` its vertices' neighbours hold, so no (n, *) temporary is made (fresh memory is
+    expensive on the development VM). A diagonal ``M`` is applied as a vector."""
     n, k = Y.shape
-    out = np.empty(k)
     d = M.diagonal()
     diagonal = M.nnz == np.count_nonzero(d) == n
-    Mop = _Diagonal(d) if diagonal else M.tocsr()
-    Cop = C.tocsr()
-    bufs = [np.empty(n * min(group, k)) for _ in range(3)]
-    for c0 in range(0, k, group):
-        w = min(group, k - c0)
-        Yc, MY, R = (b[:n * w].reshape(n, w) for b in bufs)  # C-ordered views, the last group narrower
-        Yc[...] = Y[:, c0:c0 + w]
-        lam = np.asarray(evals[c0:c0 + w], np.float64)
-        _matmul_into(Mop, Yc, MY)
-        _matmul_into(Cop, Yc, R)
-        R -= np.multiply(MY, lam[None, :], out=Yc)
-        out[c0:c0 + w] = np.linalg.norm(R, axis=0) / ((np.abs(lam) + shift) * np.linalg.norm(MY, axis=0))
-    return out
+    Cc = C.tocsr()
+    Mc = None if diagonal else M.tocsr()
+    lam = np.asarray(evals, np.float64)
+    num, den = np.zeros(k), np.zeros(k)
+    for lo in range(0, n, rows):
+        hi = min(lo + rows, n)
+        R = Cc[lo:hi] @ Y
+        MY = d[lo:hi, None] * Y[lo:hi] if diagonal else Mc[lo:hi] @ Y
+        R -= MY * lam[None, :]
+        num += np.einsum("ij,ij->j", R, R)
+        den += np.einsum("ij,ij->j", MY, MY)
+    return np.sqrt(num) / ((np.abs(lam) + shift) * np.sqrt(den))
 
 
 # -- dense --------------------------------------------------------------------------------------------------------
@@ -290,29 +287,37 @@ def _host_block(cp, mp, k, kept, sigma, tol, guard, cd, co, md, mo, neg_sigma, r
     nconv = k + 1 if k + 1 < cp.n else k
     with lock:
         r = block_shift_invert(Cs, Ms, nconv, sigma, res_shift=float(res_shift), tol=tol, guard=guard,
-                               x0=None if x0 is None else np.asarray(x0, np.float64), factor=factor)
+                               x0=None if x0 is None else np.asarray(x0, np.float64), factor=factor, split=k)
     dtype = np.asarray(cd).dtype
-    if r.evecs.shape[1] == kept and dtype == np.float64:
-        block = r.evecs  # C-ordered, in the solver's basis: the program copies it, then the basis is freed
-    else:
-        block = np.zeros((cp.n, kept), dtype)
-        m = min(kept, r.evecs.shape[1])
-        block[:, :m] = r.evecs[:, :m]
+    # the eigenvectors and the guard vectors as two C-ordered arrays in the solver's basis (float64): the program
+    # takes each as an output, with no (n, k) slice of an (n, kept) block (at 115k vertices, k = 100, 92 MB)
+    parts = []
+    for Y, w in ((r.evecs, k), (r.rest, kept - k)):
+        if Y is not None and Y.shape[1] == w and dtype == np.float64:
+            parts.append(Y)
+        else:
+            P = np.zeros((cp.n, w), dtype)
+            if Y is not None:
+                m = min(w, Y.shape[1])
+                P[:, :m] = Y[:, :m]
+            parts.append(P)
+    evecs, rest = parts
     # the sign convention and the residuals of the returned vectors here, not in the program: on the 115k-vertex
     # cat (k = 100) the program's (n, k) buffers for them cost 2.7 s of first-touch page faults per call on the
-    # 2-core development VM, the host's column groups no new (n, k) array
-    block[:, :k] *= _host_signs(block[:, :k])[None, :]
+    # 2-core development VM, the host's row blocks and column groups no new (n, k) array
+    evecs *= _host_signs(evecs)[None, :]
     evals = r.evals[:k].astype(dtype)
-    res = _host_residuals(Cs, Ms, evals, block[:, :k], float(res_shift)).astype(dtype)
+    res = _host_residuals(Cs, Ms, evals, evecs, float(res_shift)).astype(dtype)
     nxt = np.asarray(r.evals[k] if nconv > k else np.nan, dtype)
-    return (evals, block, res, nxt, key, np.asarray(r.restarts, np.int32), np.asarray(r.converged))
+    return (evals, evecs, rest, res, nxt, key, np.asarray(r.restarts, np.int32), np.asarray(r.converged))
 
 
 def _block_solve(C, M, k, sigma, tol, guard, res_shift, x0):
     n = C.shape[0]
     dtype = C.dtype
     kept = min(block_params(k + 1 if k + 1 < n else k, n, guard)[0], n)
-    out = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, kept), dtype),
+    out = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, k), dtype),
+           jax.ShapeDtypeStruct((n, kept - k), dtype),
            jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((), dtype), jax.ShapeDtypeStruct((20,), jnp.uint8),
            jax.ShapeDtypeStruct((), jnp.int32), jax.ShapeDtypeStruct((), jnp.bool_))
     fn = functools.partial(_host_block, C.pattern, M.pattern, k, kept, sigma, tol, guard)
@@ -320,8 +325,8 @@ def _block_solve(C, M, k, sigma, tol, guard, res_shift, x0):
     args = (C.diag, C.offdiag, M.diag, M.offdiag, neg_sigma, jnp.asarray(res_shift, dtype))
     if x0 is not None:
         args = args + (jax.lax.stop_gradient(jnp.asarray(x0, dtype)),)
-    evals, block, res, nxt, key, restarts, ok = jax.pure_callback(fn, out, *args, vmap_method="sequential")
-    return evals, block, res, nxt, key, restarts, ok, neg_sigma
+    evals, evecs, rest, res, nxt, key, restarts, ok = jax.pure_callback(fn, out, *args, vmap_method="sequential")
+    return evals, evecs, rest, res, nxt, key, restarts, ok, neg_sigma
 
 
 class _FactorCache:
@@ -666,7 +671,8 @@ def eigsh(
             )
         preconditioner = default_preconditioner(jax.lax.stop_gradient(C), jax.lax.stop_gradient(M))
     evals, evecs, info = _eigsh_impl(C, M, x0, preconditioner, k=k, chosen=chosen, sigma=float(sigma), tol=tol,
-                                     maxiter=int(maxiter), guard=guard, vjp=vjp, gap=gap, throw=throw)
+                                     maxiter=int(maxiter), guard=guard, vjp=vjp, gap=gap, throw=throw,
+                                     want_block=bool(return_info))
     if not throw and not isinstance(info.split_cluster, jax.core.Tracer) and bool(info.split_cluster):
         warnings.warn(
             f"k = {k} ends inside a cluster of repeated eigenvalues (lambda_{k + 1} = "
@@ -679,9 +685,12 @@ def eigsh(
 
 
 @eqx.filter_jit
-def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, guard, vjp, gap, throw):
+def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, guard, vjp, gap, throw,
+                want_block=True):
     """The solve of :func:`eigsh` after argument checks, compiled as one program per shape and method (arrays
-    traced, everything else static), so eager callers do not pay op-by-op dispatch and compilation."""
+    traced, everything else static), so eager callers do not pay op-by-op dispatch and compilation.
+    ``want_block=False``: ``info.block`` is None (the caller drops the info), so the program holds no (n, b)
+    output beside the eigenvectors (the block solver's is their concatenation with its guard vectors)."""
     n = C.shape[0]
     dtype = C.dtype
     Cs, Ms = jax.lax.stop_gradient(C), jax.lax.stop_gradient(M)
@@ -696,13 +705,13 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
         next_eval = w_all[k]
         vjp_prec, aux = "dense", (w_all, U_all)
     elif chosen == "block":
-        evals, block, residuals, next_eval, key, iterations, ok, neg_sigma = _block_solve(
-            Cs, Ms, k, sigma, tol / 10, guard, shift, x0)
-        evecs = block[:, :k]  # signs fixed and residuals computed on the host
+        evals, evecs, rest, residuals, next_eval, key, iterations, ok, neg_sigma = _block_solve(
+            Cs, Ms, k, sigma, tol / 10, guard, shift, x0)  # signs fixed and residuals computed on the host
         # the backward pass solves with the forward's factor of C - sigma M (the cache holds it under ``key``) and
         # deflates the guard Ritz vectors
         vjp_prec, aux = _apply_preconditioner, HostFactorPreconditioner(Cs, Ms, neg_sigma, key)
-        deflation = block[:, k:] if block.shape[1] > k else None
+        deflation = rest if rest.shape[1] else None
+        block = jnp.concatenate([evecs, rest], axis=1) if want_block else None
     elif chosen == "arpack":
         evals, U, next_eval = _shift_invert(Cs, Ms, k, sigma)
         evecs = U[:, :k]
@@ -734,9 +743,12 @@ def _eigsh_impl(C, M, x0, preconditioner, *, k, chosen, sigma, tol, maxiter, gua
     if chosen != "block":
         evecs = _fix_signs(evecs)
         residuals = relative_residuals(Cs, Ms, evals, evecs, shift)
-    if block is None:
+    if not want_block:
+        block = None
+    elif block is None:
         block = evecs
-    block = jax.lax.stop_gradient(block)
+    if block is not None:
+        block = jax.lax.stop_gradient(block)
     # dense eigh and ARPACK shift-invert (run to machine precision, raising itself if it does not converge) are
     # not iterated to ``tol``: their residual floor grows with n (1.1e-9 at 115k vertices), so only non-finite
     # output counts as failure; ``info.residuals`` reports the attained accuracy

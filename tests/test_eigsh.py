@@ -482,8 +482,8 @@ def test_spectrum_leaves_unreferenced_vertices_out():
 
 
 def test_host_signs_and_residuals_match_the_whole_array_versions():
-    """The host's row-block sign convention and column-group residuals (kept buffers, a diagonal mass as a vector,
-    a narrower last group) equal the whole-array formulas, ties within 0.1% included."""
+    """The host's sign convention and residuals in row blocks (a diagonal mass as a vector, a shorter last block)
+    equal the whole-array formulas, ties within 0.1% included."""
     import scipy.sparse
 
     from jaxspectral._eigsh import _host_residuals, _host_signs, _signs
@@ -503,4 +503,4 @@ def test_host_signs_and_residuals_match_the_whole_array_versions():
     for M in (scipy.sparse.diags(d).tocsr(), (scipy.sparse.diags(d) + 0.01 * (A + A.T)).tocsr()):
         Y, lam = rng.standard_normal((n, k)), rng.uniform(0.0, 3.0, k)
         ref = np.linalg.norm(C @ Y - (M @ Y) * lam, axis=0) / ((np.abs(lam) + 0.5) * np.linalg.norm(M @ Y, axis=0))
-        np.testing.assert_allclose(_host_residuals(C, M, lam, Y, 0.5), ref, rtol=1e-13)
+        np.testing.assert_allclose(_host_residuals(C, M, lam, Y, 0.5, rows=700), ref, rtol=1e-12)
