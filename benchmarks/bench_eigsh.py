@@ -590,7 +590,7 @@ def bench_breakdown(sizes: list[str], ks: list[int], reps: int) -> list[dict]:
 
     wrap(B._Space, "op", "op")
     wrap(B, "_orthonormalize", "cholqr")
-    wrap(B, "_purify", "purify")
+    wrap(B, "_finish", "purify")
     wrap(B, "_ritz", "ritz")
     out = []
     try:

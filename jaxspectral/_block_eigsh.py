@@ -13,23 +13,27 @@ thick restart that keeps the ``k + guard`` best Ritz vectors.
 Threads. From ``_PAR_MIN_ROWS`` rows on, the solve's host threads (:func:`jaxspectral._cholmod.solve_threads`,
 ``$JAXSPECTRAL_SOLVE_THREADS``) share the work that scales with ``n``: the solves' column chunks, the tall products
 against the basis in row parts (NumPy's ``matmul`` releases the GIL), the in-place rotation and the last step's
-Gram matrices in row blocks. Each part runs on one BLAS thread; with one host thread the tall products use the
-configured BLAS threads instead (:class:`_BlasThreads`).
+Gram matrices in row blocks. Products that read fewer than ``_PAR_MIN_WORK`` entries (an (n, 8) block's own
+Gram matrix and Cholesky QR at the cat) stay on the calling thread: a hand-off costs more than they do. Each part
+runs on one BLAS thread; with one host thread the tall products use the configured BLAS threads instead
+(:class:`_BlasThreads`).
 
 Orthogonalisation (:func:`_extend`). Block products of width 8 against the basis are bound by memory bandwidth (16
 columns cost 1.2x 8), so the cost is the number of reads of the basis. A first pass against the blocks the Krylov
 relation couples the new block to (the previous block and itself) removes the large components. One read of the
 whole basis then measures what is left, ``V^T W``, together with the block's own Gram matrix, and only the column
 ranges whose coefficients in the normalised block are above ``eta = tol / 10`` are subtracted: the first blocks
-(the converged directions of the largest ``theta``, where ``OP`` amplifies the loss of orthogonality most) and the
-few blocks before the first pass's. The basis stays orthogonal to ``eta``, far inside the semi-orthogonality
+(the converged directions of the largest ``theta``, where ``OP`` amplifies the loss of orthogonality most) and,
+every other block, a range after them. The basis stays orthogonal to ``eta``, far inside the semi-orthogonality
 (``sqrt(eps)``) under which the Ritz values of the projected matrix are those of the projection to working
-precision (Simon's analysis of partial reorthogonalisation). Cat, k = 100: 13.4k basis columns read against 21.7k
-for classical Gram-Schmidt with the DGKS test after the first pass (115k: 13.1k against 20.6k).
+precision (Simon's analysis of partial reorthogonalisation). Cat, k = 100: 11.8k basis columns read against 18.3k
+for classical Gram-Schmidt with the DGKS test after the first pass.
 
-Convergence inside a cycle. The wanted pairs of a mesh converge in one cycle (cat: 384 / 624 basis columns at
-k = 100 / 200), so the cycle stops growing its basis once they have: cheap probes of the last wanted pairs at
-predicted basis sizes (:class:`_Probe`), then the full test.
+Restarts and convergence tests. A cycle restarts at ``kept + nconv`` basis columns (:func:`block_params`; the
+cat's wanted pairs converge after 3 / 2 cycles at k = 100 / 200, 517 / 841 applied columns), and stops earlier
+once they have converged: cheap probes of the last wanted pairs at points predicted from the residual's decay
+with the applied columns, across restarts (:class:`_Probe`), then the full test, whose ``||M y||`` comes from
+the rotation that forms the Ritz vectors.
 
 Krylov relation. A diagonal (lumped) mass ``D`` is folded into the coordinates (``u = D^{1/2} v``), so the operator
 ``D^{1/2} (C - sigma D)^{-1} D^{1/2}`` is symmetric and the products need no mass scaling; a general ``M`` keeps the
@@ -102,7 +106,12 @@ def block_params(nconv: int, n: int, guard: int | None = None, block: int | None
 
     Defaults (measured on the cat, k = 100 / 200, CPU time against ARPACK with the same factor, one BLAS thread,
     a shared machine): ``guard = max(8, nconv // 5)``, block 8, basis ``kept + growth * nconv`` (``growth =
-    2.5``; a cycle stops earlier when the wanted pairs have converged, see :class:`_Probe`).
+    1``; a cycle stops earlier when the wanted pairs have converged, see :class:`_Probe`). With the measured
+    orthogonalisation (2026-12-25, interleaved, ratio to SciPy + CHOLMOD per round): growth 0.75 / 1 / 1.5 / 2.5
+    gave 0.84 / 0.79 / 0.82 / 0.95 at k = 100 and 0.60 / 0.51 / 0.75 / 0.64 at k = 200 (a repeat at k = 100 with
+    the probes across restarts: 0.87 / 0.82 / 0.85 for 1 / 1.5 / 2.5, within the VM's noise); at 115k, k = 100,
+    1 and 2.5 took the same time within noise (5.2-5.6 s). Growth 1 keeps the basis at ``2 kept + 2 b``
+    columns against ``kept + 2.5 nconv``: 14 against 23 MB at the cat, 214 against 362 MB at 115k.
     Blocks of 8 / 12 / 16 took 0.83 / 1.30 / 1.02x (k = 100) and 0.89 / 0.80 / 1.17x (k = 200) of ARPACK's time
     (before the one-full-pass orthogonalisation): narrower blocks need fewer solves (k = 100, growth 2: 429 / 645 /
     853 / 1125 columns at b = 4 / 8 / 16 / 32) but run their products at a lower rate. The guard Ritz vectors also
@@ -547,10 +556,11 @@ def _extend(V: np.ndarray, W: np.ndarray, space: _Space, rng: np.random.Generato
        read measure it (then DGKS's second pass); the first block of a cycle keeps classical Gram-Schmidt with
        the DGKS test (ARPACK's criterion).
 
-    Which columns are above ``eta`` (cat, k = 100): the first two or three blocks (1e-4 after a block that kept its
-    coefficients: ``OP`` amplifies the loss along the converged directions of the largest ``theta``, the constant
-    vector first) and the six to ten blocks before the first pass's; the rest are 1e-13-1e-16. 13.4k basis
-    columns read in all, against 21.7k for classical Gram-Schmidt with the DGKS test after the first pass.
+    Which columns are above ``eta`` (cat, k = 100): every other block only the first two blocks (``OP``
+    amplifies the loss of orthogonality most along the converged directions of the largest ``theta``, the
+    constant vector first); the block after it a range from the second block to about the middle of the basis (the
+    coefficients the block before kept, amplified), so no column region can be left unmeasured. 11.8k basis
+    columns read in all, against 18.3k for classical Gram-Schmidt with the DGKS test after the first pass.
     """
     b = W.shape[1]
     Vl = V[:, loc:hi]
@@ -601,6 +611,7 @@ def _extend(V: np.ndarray, W: np.ndarray, space: _Space, rng: np.random.Generato
             H += h @ R
             R = R2 @ R
     return Q, H, R
+
 
 
 def _far_ranges(h: np.ndarray, R: np.ndarray, eta: float, b: int) -> list[tuple[int, int]]:
