@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse
 from scipy.linalg.blas import dgemm
+from threadpoolctl import threadpool_limits
 
 from . import _cholmod
 
@@ -168,13 +169,24 @@ def projected_cg_host(
     iterations : int
     converged : (k,) bool
     """
-    evals = np.asarray(evals, np.float64)
-    U = np.ascontiguousarray(evecs, np.float64)
-    n, k = U.shape
+    n = np.shape(evecs)[0]
     if threads is None:
         threads = _cholmod.solve_threads() if n >= _PAR_MIN_ROWS else 1
     if not (_row_sliceable(C) and _row_sliceable(M)):  # another operator: its products stay whole
         threads = 1
+    if threads > 1:
+        # the row parts run on one BLAS thread each: with OpenBLAS's own threads under each of them the 2-core
+        # machine ran 4 threads on 2 cores (115k vertices, k = 50, an HKS loss: value and gradient 13.6 s with
+        # the default BLAS threads against 10.4 s with one, 2026-12-25)
+        with threadpool_limits(1, user_api="blas"):
+            return _projected_cg(C, M, evals, evecs, rhs, solve, tol, maxiter, deflation, threads)
+    return _projected_cg(C, M, evals, evecs, rhs, solve, tol, maxiter, deflation, threads)
+
+
+def _projected_cg(C, M, evals, evecs, rhs, solve, tol, maxiter, deflation, threads):
+    evals = np.asarray(evals, np.float64)
+    U = np.ascontiguousarray(evecs, np.float64)
+    n, k = U.shape
     rows = _Rows(n, threads)
     par = rows.t > 1
     MU = np.ascontiguousarray(_matmul_into(M, U, np.empty_like(U)))
