@@ -360,3 +360,29 @@ def test_measured_orthogonalisation_reads_less_same_pairs(mass, monkeypatch):
     assert np.abs(U.T @ (Ms @ U) - np.eye(81)).max() < 1e-12
     res = np.linalg.norm(Cs @ U - (Ms @ U) * w, axis=0) / ((np.abs(w) + shift) * np.linalg.norm(Ms @ U, axis=0))
     assert res.max() < 1e-9
+
+
+def test_cycle_ended_early_restarts_and_converges(torus, monkeypatch):
+    """A probe that ends a cycle before the wanted pairs have converged (forced here: its first call says they
+    have) leads to a thick restart from that point, with the probes covering all wanted pairs from then on; the
+    pairs are those of the dense solver."""
+    import jaxspectral._block_eigsh as B
+
+    C, M = js.laplacian(torus, mass="lumped")
+    Cs, Ms = C.to_scipy().tocsr(), M.to_scipy().tocsr()
+    ref = scipy.linalg.eigh(Cs.toarray(), Ms.toarray(), eigvals_only=True)[:21]
+    real_update = B._Probe.update
+    probes = []
+
+    def early(self, m, res):
+        probes.append(self)
+        if len(probes) == 1:
+            real_update(self, m, res)
+            return True  # the first probe ends the cycle whatever the residuals
+        return real_update(self, m, res)
+
+    monkeypatch.setattr(B._Probe, "update", early)
+    r = B.block_shift_invert(Cs, Ms, 21, -0.01, res_shift=float(default_shift(M, C)), tol=1e-10, growth=2.5)
+    assert probes and probes[0].wide  # the forced cycle's full test failed: all wanted pairs probed after it
+    assert r.converged and r.restarts >= 2
+    np.testing.assert_allclose(r.evals[1:21], ref[1:], rtol=1e-10)
