@@ -66,7 +66,7 @@ from scipy.linalg.blas import dgemm, dtrsm
 from . import _cholmod
 from ._factor import HostFactor, factorize_spd
 
-__all__ = ["BlockResult", "block_shift_invert", "block_params"]
+__all__ = ["BlockResult", "block_shift_invert", "block_params", "is_diagonal"]
 
 _REORTH = 1.0 / 0.717  # DGKS: a second Gram-Schmidt pass when the first cancelled more than this ratio
 _ETA_MAX = 1e-8  # the largest loss of orthogonality a new block may bring into the basis (about sqrt(eps))
@@ -127,10 +127,17 @@ def block_params(nconv: int, n: int, guard: int | None = None, block: int | None
     return kept, b, mmax
 
 
+def is_diagonal(M) -> bool:
+    """Whether the mass ``M`` (a SciPy sparse matrix, or a vector of its diagonal) is diagonal (lumped)."""
+    if not scipy.sparse.issparse(M):
+        return True
+    return M.nnz == np.count_nonzero(M.diagonal()) == M.shape[0]
+
+
 def _mass_mul(M):
     if scipy.sparse.issparse(M):
         d = M.diagonal()
-        if M.nnz == np.count_nonzero(d) and M.nnz == M.shape[0]:  # diagonal (lumped) mass
+        if is_diagonal(M):
             return lambda X: d[:, None] * X
         Mc = scipy.sparse.csr_matrix(M)
         return lambda X: Mc @ X
@@ -306,7 +313,7 @@ class _Space:
         self.factor = factor
         self.mmul = _mass_mul(M)
         d = M.diagonal() if scipy.sparse.issparse(M) else np.asarray(M, np.float64)
-        self.diagonal = not scipy.sparse.issparse(M) or (M.nnz == np.count_nonzero(d) == M.shape[0])
+        self.diagonal = is_diagonal(M)
         self.sq = np.sqrt(d) if self.diagonal else None
         self.d = d if self.diagonal else None
         self.M_csr = None if self.diagonal else scipy.sparse.csr_matrix(M)

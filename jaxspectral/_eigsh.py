@@ -19,7 +19,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 from jaxtyping import Array, Bool, Float, Int
 
-from ._block_eigsh import block_params, block_shift_invert
+from ._block_eigsh import block_params, block_shift_invert, is_diagonal
 from ._eigvjp import GradientWarning, attach_vjp, cut_cluster, projected_cg_host
 from ._factor import factorize_spd
 from ._lobpcg import as_pytree_callable, block_size, lobpcg
@@ -163,7 +163,7 @@ def _host_residuals(C: scipy.sparse.csr_matrix, M: scipy.sparse.csr_matrix, eval
     expensive on the development VM). A diagonal ``M`` is applied as a vector."""
     n, k = Y.shape
     d = M.diagonal()
-    diagonal = M.nnz == np.count_nonzero(d) == n
+    diagonal = is_diagonal(M)
     Cc = C.tocsr()
     Mc = None if diagonal else M.tocsr()
     lam = np.asarray(evals, np.float64)
